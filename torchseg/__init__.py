@@ -1,0 +1,14 @@
+"""torchseg: segment an articulated object into rigid body segments from multi-view silhouettes."""
+
+from .cameras import Cameras
+from .errors import ConfigError, SceneError, ShapeError, TorchsegError
+from .grid import Volume, VoxelGrid
+from .motion import RigidMotion, kabsch
+from .scene import Scene
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Cameras", "ConfigError", "RigidMotion", "Scene", "SceneError", "ShapeError", "TorchsegError",
+    "Volume", "VoxelGrid", "kabsch",
+]

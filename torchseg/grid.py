@@ -1,0 +1,109 @@
+"""Voxel grids and volumes.
+
+Voxel [i, j, k] has its centre at ``origin + voxel_size * (i, j, k)``, index order
+x, y, z (FORMAT.md). A grid is device-free (plain floats); a ``Volume`` pairs a grid
+with an occupancy tensor (X, Y, Z) bool on some device.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .errors import ShapeError, check_shape
+
+
+@dataclass(frozen=True)
+class VoxelGrid:
+    """A regular grid: ``origin`` is the world centre of voxel [0, 0, 0], in metres."""
+
+    origin: tuple[float, float, float]
+    voxel_size: float
+    shape: tuple[int, int, int]
+
+    def __post_init__(self):
+        if not (self.voxel_size > 0 and math.isfinite(self.voxel_size)):
+            raise ShapeError(f"voxel_size: expected a positive finite number, got {self.voxel_size}")
+        if len(self.shape) != 3 or any(int(s) < 1 for s in self.shape):
+            raise ShapeError(f"shape: expected three positive sizes (X, Y, Z), got {self.shape}")
+        if len(self.origin) != 3 or not all(math.isfinite(o) for o in self.origin):
+            raise ShapeError(f"origin: expected three finite numbers, got {self.origin}")
+        object.__setattr__(self, "origin", tuple(float(o) for o in self.origin))
+        object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
+        object.__setattr__(self, "voxel_size", float(self.voxel_size))
+
+    @classmethod
+    def from_bounds(cls, lo, hi, voxel_size: float) -> VoxelGrid:
+        """The grid of voxel centres covering the box [lo, hi] (3,) each, at ``voxel_size``."""
+        lo = [float(v) for v in lo]
+        hi = [float(v) for v in hi]
+        if any(h <= l for l, h in zip(lo, hi)):
+            raise ShapeError(f"bounds: expected min < max on every axis, got min {lo}, max {hi}")
+        shape = tuple(max(1, int(math.floor((h - l) / voxel_size + 1e-9)) + 1) for l, h in zip(lo, hi))
+        return cls(tuple(lo), voxel_size, shape)
+
+    @property
+    def numel(self) -> int:
+        return self.shape[0] * self.shape[1] * self.shape[2]
+
+    @property
+    def upper(self) -> tuple[float, float, float]:
+        """World centre of the last voxel [X-1, Y-1, Z-1]."""
+        return tuple(o + self.voxel_size * (s - 1) for o, s in zip(self.origin, self.shape))
+
+    def origin_tensor(self, device=None, dtype=torch.float32) -> torch.Tensor:
+        return torch.tensor(self.origin, device=device, dtype=dtype)
+
+    def centres(self, device=None, dtype=torch.float32) -> torch.Tensor:
+        """World centres of all voxels, (X, Y, Z, 3)."""
+        axes = [
+            o + self.voxel_size * torch.arange(s, device=device, dtype=dtype)
+            for o, s in zip(self.origin, self.shape)
+        ]
+        return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1)
+
+    def index_to_world(self, ijk: torch.Tensor) -> torch.Tensor:
+        """Voxel indices (*, 3) (int or float) to world points (*, 3)."""
+        check_shape("ijk", ijk, ("*", 3))
+        dtype = ijk.dtype if ijk.is_floating_point() else torch.float32
+        return self.origin_tensor(ijk.device, dtype) + self.voxel_size * ijk.to(dtype)
+
+    def world_to_index(self, xyz: torch.Tensor) -> torch.Tensor:
+        """World points (*, 3) to continuous voxel coordinates (*, 3); round for the nearest voxel."""
+        check_shape("xyz", xyz, ("*", 3))
+        return (xyz - self.origin_tensor(xyz.device, xyz.dtype)) / self.voxel_size
+
+    def subdivide(self, factor: int) -> VoxelGrid:
+        """The grid ``factor`` times finer whose voxels tile the same cells.
+
+        Coarse voxel [i] covers fine voxels [factor*i, factor*i + factor - 1].
+        """
+        fine = self.voxel_size / factor
+        origin = tuple(o - self.voxel_size / 2 + fine / 2 for o in self.origin)
+        return VoxelGrid(origin, fine, tuple(s * factor for s in self.shape))
+
+
+@dataclass(frozen=True)
+class Volume:
+    """A grid and its occupancy (X, Y, Z) bool."""
+
+    grid: VoxelGrid
+    occupancy: torch.Tensor
+
+    def __post_init__(self):
+        check_shape("occupancy", self.occupancy, self.grid.shape)
+        if self.occupancy.dtype != torch.bool:
+            raise ShapeError(f"occupancy: expected dtype torch.bool, got {self.occupancy.dtype}")
+
+    def to(self, device) -> Volume:
+        return Volume(self.grid, self.occupancy.to(device))
+
+    @property
+    def count(self) -> int:
+        return int(self.occupancy.sum())
+
+    def points(self, dtype=torch.float32) -> torch.Tensor:
+        """World centres of the occupied voxels, (V, 3)."""
+        return self.grid.index_to_world(self.occupancy.nonzero().to(dtype))

@@ -3,6 +3,7 @@
 from .cameras import Cameras
 from .errors import ConfigError, SceneError, ShapeError, TorchsegError
 from .grid import Volume, VoxelGrid
+from .labelling import LabellingConfig, component_sizes, components_touching, connected_components
 from .motion import RigidMotion, kabsch
 from .scene import Scene
 
@@ -11,4 +12,5 @@ __version__ = "0.1.0"
 __all__ = [
     "Cameras", "ConfigError", "RigidMotion", "Scene", "SceneError", "ShapeError", "TorchsegError",
     "Volume", "VoxelGrid", "kabsch",
+    "LabellingConfig", "component_sizes", "components_touching", "connected_components",
 ]

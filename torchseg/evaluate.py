@@ -44,3 +44,90 @@ def mask_iou(a: torch.Tensor, b: torch.Tensor) -> float:
     if union == 0:
         return 1.0
     return float((a & b).sum() / union)
+
+
+def truth_partition(labels_inside: torch.Tensor, hull: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
+    """Ground-truth labels of every hull voxel (X, Y, Z) long, 0 outside the hull.
+
+    ``labels_inside`` (X, Y, Z): 1 + segment index for voxel centres inside a true mesh
+    (``GroundTruth.labels``), 0 elsewhere. Hull voxels outside every mesh (the hull's
+    phantom volume and its discretisation shell) take the label of the nearest inside
+    voxel, so the truth partitions the hull as a segmentation must.
+    """
+    check_shape("hull", hull, tuple(labels_inside.shape))
+    out = torch.zeros_like(labels_inside, dtype=torch.long)
+    idx = hull.nonzero()
+    lab = labels_inside[hull].long()
+    inside = lab > 0
+    if bool(inside.any()) and not bool(inside.all()):
+        src, src_lab = idx[inside].float(), lab[inside]
+        far = idx[~inside].float()
+        nearest = torch.cat([torch.cdist(c, src).argmin(1) for c in far.split(chunk)])
+        lab[~inside] = src_lab[nearest]
+    out[hull] = lab
+    return out
+
+
+def score_segmentation(labels: torch.Tensor, resolved: torch.Tensor, segment_ids, truth: torch.Tensor,
+                       motions=None, true_motions=None, centroids=None) -> dict:
+    """Per true segment: the best-matching predicted segment, its IoU and motion error.
+
+    labels/resolved (X, Y, Z) predicted (FORMAT.md values), truth (X, Y, Z) from
+    ``truth_partition`` (1 + true segment index). The match is the predicted segment whose
+    resolved mask overlaps the true segment best. With motions (S, F) predicted,
+    true_motions (S_true, F) and centroids (S_true, 3), motion errors are measured at the
+    true segment's centroid. Returns {"segments": [...], "mean_iou", "mean_iou_labels",
+    "max_rotation_deg", "max_translation_mm"}.
+    """
+    from .motion import motion_error
+
+    ids = [int(i) for i in segment_ids]
+    rows = []
+    for s in range(1, int(truth.max()) + 1):
+        true_mask = truth == s
+        ious = [mask_iou(resolved == i, true_mask) for i in ids]
+        k = max(range(len(ids)), key=lambda j: ious[j]) if ids else None
+        row = {"truth": s, "match": ids[k] if k is not None else None, "iou": ious[k] if k is not None else 0.0,
+               "iou_labels": mask_iou(labels == ids[k], true_mask) if k is not None else 0.0}
+        if k is not None and motions is not None and true_motions is not None:
+            F = motions.batch_shape[1]
+            c = centroids[s - 1].to(motions.t).expand(F, 3)
+            rot, trans = motion_error(motions[k], true_motions[s - 1].to(motions.device, motions.dtype), c)
+            row["rotation_deg"] = float(rot.max()) * 180 / 3.141592653589793
+            row["translation_mm"] = float(trans.max()) * 1000
+        rows.append(row)
+    out = {"segments": rows, "mean_iou": sum(r["iou"] for r in rows) / max(len(rows), 1),
+           "mean_iou_labels": sum(r["iou_labels"] for r in rows) / max(len(rows), 1)}
+    if rows and "rotation_deg" in rows[0]:
+        out["max_rotation_deg"] = max(r["rotation_deg"] for r in rows)
+        out["max_translation_mm"] = max(r["translation_mm"] for r in rows)
+    return out
+
+
+def score_run(result, truth) -> dict:
+    """Scores of a ``pipeline.RunResult`` against a synthetic ``GroundTruth``.
+
+    Segment IoU (resolved labels, and the paper's exclusive labels), motion error at each
+    true segment's centroid (max over frames), ambiguous voxels as a fraction of the
+    reference hull, and the adjusted Rand index of the point clusters.
+    """
+    seg, grid = result.segmentation, result.grid
+    hull = result.hulls[result.scene.reference_frame].cpu()
+    part = truth_partition(truth.labels(grid), hull)
+    centroids = torch.stack([
+        grid.index_to_world((part == s).nonzero().double()).mean(0) if bool((part == s).any())
+        else torch.full((3,), float("nan"), dtype=torch.float64)
+        for s in range(1, len(truth.segment_names) + 1)
+    ])
+    out = score_segmentation(seg.labels.cpu(), seg.resolved.cpu(), seg.segment_ids, part,
+                             seg.motions.to("cpu", torch.float64), truth.motions.to(dtype=torch.float64), centroids)
+    for row in out["segments"]:
+        row["name"] = truth.segment_names[row["truth"] - 1]
+    out["ambiguous_fraction"] = seg.ambiguous_voxels / max(int(hull.sum()), 1)
+    point_label = torch.full((len(result.scene.point_ids),), -1, dtype=torch.long)
+    for i, pts in enumerate(seg.segment_points):
+        point_label[list(pts)] = i
+    clustered = point_label >= 0
+    out["cluster_ari"] = (adjusted_rand_index(point_label[clustered], truth.point_segment[clustered])
+                          if int(clustered.sum()) > 1 else 1.0)
+    return out

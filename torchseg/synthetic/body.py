@@ -94,6 +94,15 @@ def capsule(length: float, radius: float, direction=(0, 0, -1), sections: int = 
     return _point_along(m, direction)
 
 
+def spindle(length: float, radius: float, overhang: float, direction=(0, 0, -1)) -> trimesh.Trimesh:
+    """An elongated ellipsoid from the local origin along ``direction``, ``overhang`` past both ends.
+
+    Limbs narrow towards their joints like this, so two segments share little volume there.
+    """
+    m = ellipsoid((radius, radius, length / 2 + overhang), (0, 0, length / 2), subdivisions=4)
+    return _point_along(m, direction)
+
+
 def ellipsoid(radii, centre=(0, 0, 0), subdivisions: int = 3) -> trimesh.Trimesh:
     """An ellipsoid of semi-axes ``radii`` (3,) centred at ``centre`` in the local frame."""
     m = trimesh.creation.icosphere(subdivisions=subdivisions)

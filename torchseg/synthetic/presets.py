@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .body import Body, Segment, box, capsule, ellipsoid, homogeneous, rotation
+from .body import Body, Segment, box, capsule, ellipsoid, homogeneous, rotation, spindle
 
 
 @dataclass
@@ -76,8 +76,8 @@ def _root(F: int, translation, rotvecs=None) -> np.ndarray:
 
 def _arm_segments(hand: bool) -> list[Segment]:
     segs = [
-        Segment("upper_arm", capsule(0.28, 0.045, (1, 0, 0)), points=4),
-        Segment("forearm", capsule(0.26, 0.038, (1, 0, 0)), parent=0, offset=np.array([0.28, 0, 0]),
+        Segment("upper_arm", spindle(0.28, 0.05, 0.02, (1, 0, 0)), points=4),
+        Segment("forearm", spindle(0.26, 0.042, 0.02, (1, 0, 0)), parent=0, offset=np.array([0.28, 0, 0]),
                 joint="hinge", axis=np.array([0, 0, 1.0]), points=4),
     ]
     if hand:

@@ -1,0 +1,357 @@
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from torchseg.cameras import Cameras, look_at
+from torchseg.errors import ConfigError, SceneError, ShapeError
+from torchseg.grid import VoxelGrid
+from torchseg.hull import (
+    OUTSIDE_IMAGE, HullConfig, _carve_coarse_to_fine, _Rig, carve, carve_dense, scene_grid, visual_hulls,
+    working_bounds,
+)
+
+DIST = (-0.25, 0.08, 0.002, -0.003, 0.01)
+RULES = [dict(max_disagreeing_views=k, outside_image=o, min_views=m)
+         for k in (0, 1) for o in OUTSIDE_IMAGE for m in (1, 2, 3)]
+
+
+def ring_cameras(C=4, size=(64, 48), focal=60.0, dist=None, dtype=torch.float32, radius=1.5, target=(0, 0, 0)):
+    a = torch.arange(C, dtype=torch.float64) * 2 * math.pi / C + 0.3
+    eye = torch.stack([radius * torch.cos(a), radius * torch.sin(a), 0.4 + 0.2 * torch.sin(2 * a)], -1)
+    R, t = look_at(eye, torch.tensor([target], dtype=torch.float64).expand(C, 3), torch.tensor([0.0, 0, 1]))
+    W, H = size
+    K = torch.tensor([[focal, 0, (W - 1) / 2], [0, focal, (H - 1) / 2], [0, 0, 1]], dtype=torch.float64)
+    d = torch.zeros(C, 5, dtype=torch.float64) if dist is None else torch.tensor(dist, dtype=torch.float64).expand(C, 5)
+    return Cameras(tuple(f"c{i}" for i in range(C)), K.expand(C, 3, 3).clone().to(dtype), R.to(dtype),
+                   t.to(dtype), d.clone().to(dtype), ((W, H),) * C)
+
+
+def blob_silhouettes(cameras, centre=(0.02, -0.01, 0.03), radii=(0.16, 0.1, 0.22), speckle=0.0, seed=0):
+    """Silhouettes (C, H, W) of points dense inside an ellipsoid, optionally with random flipped pixels."""
+    g = torch.Generator().manual_seed(seed)
+    p = torch.randn(60000, 3, generator=g, dtype=torch.float64)
+    p = p / p.norm(dim=-1, keepdim=True) * torch.rand(60000, 1, generator=g, dtype=torch.float64) ** (1 / 3)
+    p = p * torch.tensor(radii, dtype=torch.float64) + torch.tensor(centre, dtype=torch.float64)
+    uv, z = cameras.to(dtype=torch.float64).project(p)
+    H, W = cameras.image_size
+    sil = torch.zeros(len(cameras), H, W, dtype=torch.bool)
+    r = uv.round().long()
+    for c, (w, h) in enumerate(cameras.resolution):
+        ok = (z[c] > 0) & (r[c, :, 0] >= 0) & (r[c, :, 0] < w) & (r[c, :, 1] >= 0) & (r[c, :, 1] < h)
+        sil[c, r[c, ok, 1], r[c, ok, 0]] = True
+    if speckle:
+        sil ^= torch.rand(sil.shape, generator=g) < speckle
+    return sil
+
+
+def reference_votes(cameras, silhouettes, grid):
+    """Voxel by voxel, camera by camera, in plain numpy float64 (OpenCV k1, k2, p1, p2, k3 model).
+
+    Returns, per voxel (X, Y, Z), how many cameras see it and how many of those say outside.
+    """
+    K, R, t, D = (getattr(cameras, n).double().numpy() for n in ("K", "R", "t", "dist"))
+    sil = silhouettes.numpy()
+    seen_count = np.zeros(grid.shape, dtype=int)
+    out_count = np.zeros(grid.shape, dtype=int)
+    for i, j, k in np.ndindex(*grid.shape):
+        P = np.array(grid.origin) + grid.voxel_size * np.array([i, j, k], dtype=float)
+        for c in range(len(cameras)):
+            x, y, z = R[c] @ P + t[c]
+            if z <= 0:
+                continue
+            x, y = x / z, y / z
+            k1, k2, p1, p2, k3 = D[c][:5]
+            r2 = x * x + y * y
+            radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+            xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+            yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+            u = np.rint(K[c, 0, 0] * xd + K[c, 0, 2])
+            v = np.rint(K[c, 1, 1] * yd + K[c, 1, 2])
+            w, h = cameras.resolution[c]
+            if 0 <= u <= w - 1 and 0 <= v <= h - 1:
+                seen_count[i, j, k] += 1
+                out_count[i, j, k] += not sil[c, int(v), int(u)]
+    return seen_count, out_count
+
+
+def reference_rule(seen, out, C, max_disagreeing_views=0, outside_image="abstain", min_views=2):
+    enough = seen == C if outside_image == "empty" else True
+    return enough & (seen >= min_views) & (out <= max_disagreeing_views)
+
+
+def awkward_rig(dtype):
+    """Three cameras: two that see parts of the grid (principal point off-centre, narrow), one inside the grid's box."""
+    ring = ring_cameras(C=2, dist=DIST, dtype=torch.float64)
+    eye = torch.tensor([[0.05, 0.03, 0.02]], dtype=torch.float64)
+    R, t = look_at(eye, torch.tensor([[1.0, 0.2, 0.1]], dtype=torch.float64), torch.tensor([0.0, 0, 1]))
+    K = torch.tensor([[[90.0, 0, 5.0], [0, 90.0, 23.5], [0, 0, 1]], [[400.0, 0, 31.5], [0, 400.0, 23.5], [0, 0, 1]],
+                      [[40.0, 0, 20.0], [0, 40.0, 15.0], [0, 0, 1]]], dtype=torch.float64)
+    cams = Cameras(("off-centre", "narrow", "inner"), K, torch.cat([ring.R, R]),
+                   torch.cat([ring.t, t]), torch.cat([ring.dist, torch.tensor([[0.05, 0, 0, 0, 0]])]).double(),
+                   ((64, 48), (64, 48), (40, 30)))
+    return cams.to(dtype=dtype)
+
+
+# projection ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dist", [None, DIST])
+def test_projection_matches_cameras_project(dist, dtype):
+    cams = ring_cameras(C=5, dist=dist, dtype=dtype)
+    X = torch.rand(300, 3, dtype=dtype) - 0.5
+    u, v, z = _Rig(cams, VoxelGrid((0, 0, 0), 0.1, (2, 2, 2)), HullConfig()).project(X)
+    uv, depth = cams.project(X)
+    tol = 1e-9 if dtype == torch.float64 else 2e-3
+    torch.testing.assert_close(torch.stack([u, v], -1), uv, atol=tol, rtol=0)
+    torch.testing.assert_close(z, depth, atol=tol * 1e-2, rtol=0)
+
+
+def test_projection_is_independent_of_the_batch():
+    cams = ring_cameras(C=8, dist=DIST)
+    rig = _Rig(cams, VoxelGrid((0, 0, 0), 0.1, (2, 2, 2)), HullConfig())
+    X = torch.rand(5003, 3) - 0.5
+    full = torch.stack(rig.project(X))
+    for start, n in ((0, 1), (17, 333), (4000, 1003)):
+        assert torch.equal(torch.stack(rig.project(X[start:start + n])), full[:, :, start:start + n])
+
+
+# the exact rule against the per-voxel reference ----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def reference_scene():
+    cams = awkward_rig(torch.float64)
+    grid = VoxelGrid((-0.22, -0.17, -0.12), 0.05, (10, 8, 6))
+    sil = torch.stack([blob_silhouettes(cams, seed=0, speckle=0.02), blob_silhouettes(cams, seed=1, speckle=0.3)])
+    votes = [reference_votes(cams, s, grid) for s in sil]
+    return cams, grid, sil, votes
+
+
+@pytest.mark.parametrize("rule", RULES, ids=lambda r: "k{max_disagreeing_views}-{outside_image}-m{min_views}".format(**r))
+def test_matches_per_voxel_reference(rule, reference_scene):
+    cams, grid, sil, votes = reference_scene
+    config = HullConfig(**rule)
+    want = np.stack([reference_rule(seen, out, len(cams), **rule) for seen, out in votes])
+    dense = carve_dense(cams, sil, grid, config)
+    fine = carve(cams, sil, grid, replace_factor(config, 3))
+    assert dense.shape == fine.shape == (2, 10, 8, 6)
+    np.testing.assert_array_equal(dense.numpy(), want)
+    np.testing.assert_array_equal(fine.numpy(), want)
+    assert 0 < want.sum() < want.size  # the rule does something here
+
+
+def test_reference_scene_is_awkward(reference_scene):
+    """The reference test's rig has voxels behind a camera, off an image and seen by 0..3 cameras."""
+    cams, grid, _, votes = reference_scene
+    seen, out = votes[0]
+    assert set(np.unique(seen)) == {0, 1, 2, 3}
+    assert set(np.unique(out)) >= {0, 1, 2}
+    depth = cams.to_camera(grid.centres(dtype=torch.float64).reshape(-1, 3))[..., 2]
+    assert bool((depth[2] < 0).any()) and bool((depth[2] > 0).any())
+
+
+def replace_factor(config, factor):
+    from dataclasses import replace
+
+    return replace(config, coarse_factor=factor)
+
+
+# coarse to fine == dense --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("shape,factor,budget", [((20, 16, 18), 4, 2**16), ((17, 13, 11), 4, 2**28),
+                                                 ((9, 23, 5), 3, 2**20), ((11, 11, 11), 5, 2**28), ((3, 2, 7), 4, 2**28)])
+@pytest.mark.parametrize("rule", [RULES[1], RULES[5], RULES[10]],
+                         ids=lambda r: "k{max_disagreeing_views}-{outside_image}-m{min_views}".format(**r))
+def test_coarse_to_fine_equals_dense(shape, factor, budget, rule, device):
+    cams = ring_cameras(C=5, dist=DIST).to(device)
+    size = 0.6 / max(shape)
+    grid = VoxelGrid((-0.3, -0.25, -0.28), size, shape)
+    sil = torch.stack([blob_silhouettes(cams.to("cpu"), seed=s, speckle=p) for s, p in ((0, 0), (1, 0.01), (2, 0.2))])
+    sil = sil.to(device)
+    config = HullConfig(coarse_factor=factor, chunk_bytes=budget, **rule)  # 2**16: many chunks, slabs, frame batches
+    dense = carve_dense(cams, sil, grid, config)
+    fine, refined = _carve_coarse_to_fine(cams, sil, grid, config)
+    assert fine.device == sil.device and fine.dtype == torch.bool
+    assert torch.equal(fine, dense)
+    assert refined <= len(sil) * grid.numel  # one pass per frame batch at most
+
+
+def test_coarse_to_fine_equals_dense_near_and_behind_cameras():
+    cams = awkward_rig(torch.float32)
+    grid = VoxelGrid((-0.3, -0.25, -0.2), 0.017, (37, 29, 26))
+    sil = torch.stack([blob_silhouettes(cams, seed=s, speckle=p) for s, p in ((0, 0.0), (3, 0.05))])
+    for rule in RULES[::3]:
+        config = HullConfig(coarse_factor=4, **rule)
+        assert torch.equal(carve(cams, sil, grid, config), carve_dense(cams, sil, grid, config)), rule
+
+
+def test_refinement_grows_with_the_surface():
+    cams = ring_cameras(C=6, size=(320, 240), focal=300.0)
+    sil = blob_silhouettes(cams, radii=(0.2, 0.2, 0.2), centre=(0, 0, 0))
+    counts = []
+    for n in (24, 48):
+        grid = VoxelGrid((-0.3, -0.3, -0.3), 0.6 / (n - 1), (n, n, n))
+        occ, refined = _carve_coarse_to_fine(cams, sil, grid, HullConfig())
+        assert torch.equal(occ, carve_dense(cams, sil, grid))
+        counts.append(refined)
+    assert counts[1] < 0.25 * 48**3  # most of the volume is settled by whole cells
+    assert counts[1] / counts[0] < 5.0  # 8x the voxels, ~4x the surface
+
+
+def test_factor_one_is_dense():
+    cams = ring_cameras(C=3, dist=DIST)
+    grid = VoxelGrid((-0.3, -0.25, -0.28), 0.05, (9, 8, 7))
+    sil = blob_silhouettes(cams)
+    assert torch.equal(carve(cams, sil, grid, HullConfig(coarse_factor=1)), carve_dense(cams, sil, grid))
+
+
+# degenerate inputs -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("carver", [carve, carve_dense])
+def test_empty_and_full_silhouettes(carver, reference_scene):
+    cams, grid, _, votes = reference_scene
+    seen = votes[0][0]  # the cameras that see a voxel do not depend on the silhouettes
+    H, W = cams.image_size
+    empty = torch.zeros(3, H, W, dtype=torch.bool)
+    assert not bool(carver(cams, empty, grid, HullConfig(min_views=1)).any())
+    full = torch.ones(3, H, W, dtype=torch.bool)
+    for m in (1, 2, 3):
+        occ = carver(cams, full, grid, HullConfig(min_views=m, coarse_factor=3))
+        np.testing.assert_array_equal(occ.numpy(), seen >= m)
+        assert occ.any()
+
+
+def test_zero_frames_and_single_voxel():
+    cams = ring_cameras(C=3)
+    H, W = cams.image_size
+    grid = VoxelGrid((0, 0, 0), 0.05, (5, 4, 3))
+    assert carve(cams, torch.zeros(0, 3, H, W, dtype=torch.bool), grid).shape == (0, 5, 4, 3)
+    assert carve_dense(cams, torch.zeros(0, 3, H, W, dtype=torch.bool), grid).shape == (0, 5, 4, 3)
+    one = VoxelGrid((0, 0, 0), 0.05, (1, 1, 1))
+    sil = blob_silhouettes(cams)
+    assert carve(cams, sil, one).tolist() == [[[True]]] == carve_dense(cams, sil, one).tolist()
+
+
+def test_inputs_not_modified():
+    cams = ring_cameras(C=3, dist=DIST)
+    sil = blob_silhouettes(cams, speckle=0.1)
+    before = sil.clone()
+    K = cams.K.clone()
+    carve(cams, sil, VoxelGrid((-0.3, -0.25, -0.28), 0.05, (9, 8, 7)))
+    assert torch.equal(sil, before) and torch.equal(cams.K, K)
+
+
+def test_bad_inputs():
+    cams = ring_cameras(C=3)
+    H, W = cams.image_size
+    grid = VoxelGrid((0, 0, 0), 0.05, (5, 4, 3))
+    good = torch.zeros(3, H, W, dtype=torch.bool)
+    for carver in (carve, carve_dense):
+        with pytest.raises(ShapeError, match=r"expected shape .*\(3, 48, 64\).*got \(2, 48, 64\)"):
+            carver(cams, good[:2], grid)
+        with pytest.raises(ShapeError, match="got \\(3, 48, 63\\)"):
+            carver(cams, good[..., :63], grid)
+        with pytest.raises(ShapeError, match="got \\(48, 64\\)"):
+            carver(cams, good[0], grid)
+        with pytest.raises(ShapeError, match="torch.bool, got torch.uint8"):
+            carver(cams, good.to(torch.uint8), grid)
+        with pytest.raises(ShapeError, match="VoxelGrid"):
+            carver(cams, good, ((0, 0, 0), 0.05, (5, 4, 3)))
+        with pytest.raises(ConfigError, match="HullConfig"):
+            carver(cams, good, grid, {"min_views": 2})
+        with pytest.raises(ShapeError, match="Cameras"):
+            carver(None, good, grid)
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("outside_image", "carve", r"\['abstain', 'empty'\], got 'carve'"),
+    ("max_disagreeing_views", -1, ">= 0, got -1"),
+    ("min_views", 0, ">= 1, got 0"),
+    ("coarse_factor", 0, ">= 1, got 0"),
+    ("coarse_factor", 2.0, "integer >= 1, got 2.0"),
+    ("voxel_size", 0.0, "positive finite number, got 0.0"),
+    ("coarse_margin_px", -0.5, ">= 0, got -0.5"),
+    ("chunk_bytes", 1000, ">= 65536, got 1000"),
+])
+def test_bad_config(field, value, match):
+    with pytest.raises(ConfigError, match=match):
+        HullConfig(**{field: value})
+
+
+# working bounds ------------------------------------------------------------------------------
+
+
+def test_working_bounds_holds_the_object():
+    cams = ring_cameras(C=6, size=(160, 120), focal=150.0, dist=DIST, radius=2.0, target=(0.1, 0, 0.3))
+    centre, radii = np.array([0.1, 0.05, 0.35]), np.array([0.15, 0.1, 0.3])
+    sil = torch.stack([blob_silhouettes(cams, centre=tuple(centre), radii=tuple(radii))] * 2)
+    margin = 0.05
+    lo, hi = working_bounds(cams, sil, margin=margin)
+    lo, hi = np.array(lo), np.array(hi)
+    assert np.all(lo <= centre - radii - margin + 1e-9) and np.all(hi >= centre + radii + margin - 1e-9)
+    # the hull of an ellipsoid from 6 views plus one search voxel is not much larger than the ellipsoid
+    assert np.all(lo >= centre - 1.6 * radii - margin - 0.05) and np.all(hi <= centre + 1.6 * radii + margin + 0.05)
+    points = torch.tensor([[[0.0, 0.0, 1.5], [float("nan")] * 3]])
+    lo2, hi2 = working_bounds(cams, sil, points=points, margin=margin)
+    assert hi2[2] == pytest.approx(1.5 + margin) and lo2 == pytest.approx(tuple(lo))
+
+
+def test_working_bounds_degenerate():
+    cams = ring_cameras(C=4)
+    H, W = cams.image_size
+    with pytest.warns(UserWarning, match="no camera sees the object"):
+        lo, hi = working_bounds(cams, torch.zeros(4, H, W, dtype=torch.bool), margin=0.0)
+    assert lo[0] <= -1.5 and hi[0] >= 1.5  # the search box spans the ring of cameras
+    parallel = Cameras(cams.names, cams.K, cams.R[:1].expand(4, 3, 3), cams.t, cams.dist, cams.resolution)
+    with pytest.raises(SceneError, match="parallel"):
+        working_bounds(parallel, torch.zeros(4, H, W, dtype=torch.bool))
+    with pytest.raises(ConfigError, match="cells"):
+        working_bounds(cams, torch.zeros(4, H, W, dtype=torch.bool), cells=0)
+
+
+# synthetic presets ---------------------------------------------------------------------------
+
+synthetic = pytest.importorskip("torchseg.synthetic")
+
+
+@pytest.fixture(scope="module", params=["arm", "arm_hand", "humanoid", "chain"])
+def preset(request):
+    return synthetic.make_scene(request.param, size="small", frames=2)
+
+
+def test_hull_contains_the_object(preset):
+    """Every voxel centre more than one voxel deep inside a segment mesh is in the hull; the hull stays tight."""
+    grid = preset.grid()
+    hulls = visual_hulls(preset.scene, grid)
+    assert hulls.shape == (2, *grid.shape)
+    occ = hulls[preset.scene.reference_frame].reshape(-1)
+    centres = grid.centres(dtype=torch.float64).reshape(-1, 3)
+    inside = preset.truth.contains(centres)  # (S, V)
+    deep = torch.zeros(len(centres), dtype=torch.bool)
+    for s, mesh in enumerate(preset.truth.meshes):
+        index = inside[s].nonzero()[:, 0]
+        depth = mesh.nearest.signed_distance(centres[index].numpy())  # positive inside
+        deep[index[torch.from_numpy(depth > grid.voxel_size)]] = True
+    assert int(deep.sum()) > 20
+    assert not bool((deep & ~occ).any()), f"{int((deep & ~occ).sum())} deep voxels carved away"
+    ratio = float(occ.sum()) / float(inside.any(0).sum())
+    print(f"{preset.preset}: hull / object voxels = {ratio:.3f}")
+    assert 0.8 < ratio < 2.0
+
+
+def test_scene_grid_with_and_without_bounds(preset):
+    from dataclasses import replace
+
+    scene = preset.scene
+    grid = scene_grid(scene, HullConfig(voxel_size=preset.voxel_size))
+    assert grid == preset.grid()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        found = scene_grid(replace(scene, bounds=None), HullConfig(voxel_size=0.05))
+    truth = np.concatenate([np.asarray(m.bounds) for m in preset.truth.meshes])
+    assert np.all(np.array(found.origin) <= truth.min(0)) and np.all(np.array(found.upper) >= truth.max(0) - 0.05)

@@ -1,0 +1,7 @@
+"""``python -m torchseg`` is ``python -m torchseg.run``."""
+
+import sys
+
+from .run import main
+
+sys.exit(main())

@@ -1,0 +1,482 @@
+"""Visual hull: carve a voxel grid with multi-view silhouettes, densely or coarse to fine.
+
+The occupancy rule, shared exactly by every path: a camera *sees* a voxel when the voxel
+centre is in front of it (depth > 0) and its projection (lens distortion included),
+rounded to the nearest pixel centre, falls on that camera's image. A camera that sees a
+voxel *votes outside* when that pixel is background. With ``outside_image="abstain"`` a
+camera that does not see a voxel does not vote; with ``"empty"`` it carves the voxel. A
+voxel is occupied when at least ``min_views`` cameras see it (all C of them under
+``"empty"``) and at most ``max_disagreeing_views`` of those vote outside.
+
+Silhouettes are read by an integer gather at the rounded pixel; no ``grid_sample``.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, replace
+
+import torch
+from kornia.geometry.calibration import distort_points
+
+from .cameras import Cameras
+from .errors import ConfigError, SceneError, ShapeError, check_shape
+from .grid import VoxelGrid
+from .scene import Scene
+
+#: Valid values of ``HullConfig.outside_image``.
+OUTSIDE_IMAGE = ("abstain", "empty")
+
+#: Bytes held per voxel and camera while projecting: some 30 live (C, n) float
+#: intermediates of the distortion polynomial plus the gather index.
+_PROJECTION_FLOATS = 30
+#: Cell corners closer to a camera's focal plane than this fraction of the scene's
+#: coordinate scale are treated as of unknown side, so float rounding of the depth of a
+#: voxel centre can never contradict a cell's verdict.
+_DEPTH_TOLERANCE = 1e-5
+#: Lens curvature margin = this times the summed second differences of the projected
+#: cell corners: the interpolation bound L^2 |g''| / 8 with a safety factor of 2.
+_CURVATURE_SAFETY = 0.25
+
+
+@dataclass(frozen=True)
+class HullConfig:
+    """Visual hull carving."""
+
+    voxel_size: float = 0.01
+    """Voxel edge in metres for grids built from the scene's bounds (``scene_grid``)."""
+    max_disagreeing_views: int = 0
+    """k-of-C tolerance: a voxel stays occupied while at most this many of the cameras that see it say outside."""
+    outside_image: str = "abstain"
+    """A camera that does not see a voxel (off its image, or behind it): "abstain" does not vote, "empty" carves."""
+    min_views: int = 2
+    """Fewest cameras that must see a voxel for it to be occupied."""
+    coarse_factor: int = 4
+    """Coarse-to-fine cell edge in fine voxels (cells of factor^3 voxels); 1 carves densely."""
+    coarse_margin_px: float = 0.5
+    """Pixels added around a cell's projected footprint against float rounding (lens curvature is added per cell)."""
+    chunk_bytes: int = 256 * 2**20
+    """Memory budget of the largest intermediate, in bytes."""
+
+    def __post_init__(self):
+        if not (isinstance(self.voxel_size, (int, float)) and self.voxel_size > 0 and math.isfinite(self.voxel_size)):
+            raise ConfigError(f"hull.voxel_size: expected a positive finite number, got {self.voxel_size!r}")
+        for name, low in (("max_disagreeing_views", 0), ("min_views", 1), ("coarse_factor", 1)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ConfigError(f"hull.{name}: expected an integer >= {low}, got {value!r}")
+        if self.outside_image not in OUTSIDE_IMAGE:
+            raise ConfigError(f"hull.outside_image: expected one of {list(OUTSIDE_IMAGE)}, got {self.outside_image!r}")
+        margin = self.coarse_margin_px
+        if not (isinstance(margin, (int, float)) and margin >= 0 and math.isfinite(margin)):
+            raise ConfigError(f"hull.coarse_margin_px: expected a finite number >= 0, got {margin!r}")
+        if not isinstance(self.chunk_bytes, int) or isinstance(self.chunk_bytes, bool) or self.chunk_bytes < 2**16:
+            raise ConfigError(f"hull.chunk_bytes: expected an integer >= 65536, got {self.chunk_bytes!r}")
+
+
+# public API ----------------------------------------------------------------------------
+
+
+def carve_dense(cameras: Cameras, silhouettes: torch.Tensor, grid: VoxelGrid,
+                config: HullConfig = HullConfig()) -> torch.Tensor:
+    """Visual hull by testing every voxel centre: silhouettes (C, H, W) or (F, C, H, W) bool.
+
+    Returns occupancy (X, Y, Z) or (F, X, Y, Z) bool on the silhouettes' device; (H, W) is
+    ``cameras.image_size``. Voxels are chunked to ``config.chunk_bytes``; each chunk is
+    projected once and gathered for all F frames.
+    """
+    rig, sil, single = _prepare(cameras, silhouettes, grid, config)
+    F = sil.shape[0]
+    out = torch.zeros(F, grid.numel, dtype=torch.bool, device=sil.device)
+    if F:
+        flat_sil = sil.reshape(F, -1)  # (F, C*H*W)
+        step = _voxels_per_chunk(config, len(cameras), F, rig.dtype)
+        for start in range(0, grid.numel, step):
+            stop = min(start + step, grid.numel)
+            index = torch.arange(start, stop, device=sil.device)
+            out[:, start:stop] = _voxel_occupancy(rig, flat_sil, grid, _unravel(index, grid.shape), config)
+    out = out.reshape(F, *grid.shape)
+    return out[0] if single else out
+
+
+def carve(cameras: Cameras, silhouettes: torch.Tensor, grid: VoxelGrid,
+          config: HullConfig = HullConfig()) -> torch.Tensor:
+    """Visual hull coarse to fine, equal voxel for voxel to ``carve_dense``.
+
+    Silhouettes (C, H, W) or (F, C, H, W) bool -> occupancy (X, Y, Z) or (F, X, Y, Z) bool.
+    Cells of ``coarse_factor``^3 voxels (partial at the far faces) are tested per camera
+    with a pixel box that holds every pixel a voxel centre of the cell can round to (its
+    projected corners, widened by the rounding range, ``coarse_margin_px`` and a lens
+    curvature term). Summed-area tables count the object pixels in each box, which bounds
+    every voxel's number of seeing and of outside-voting cameras; cells whose bounds
+    settle the rule are filled or emptied whole, the rest are carved voxel by voxel, so
+    the cost grows with the hull's surface rather than its volume.
+    """
+    occupancy, _ = _carve_coarse_to_fine(cameras, silhouettes, grid, config)
+    return occupancy
+
+
+def visual_hulls(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig()) -> torch.Tensor:
+    """Visual hull of every frame of ``scene`` on ``grid``: (F, X, Y, Z) bool on the scene's device."""
+    if not isinstance(scene, Scene):
+        raise ShapeError(f"scene: expected a torchseg.Scene, got {type(scene).__name__}")
+    return carve(scene.cameras, scene.silhouettes, grid, config)
+
+
+def scene_grid(scene: Scene, config: HullConfig = HullConfig()) -> VoxelGrid:
+    """The working grid at ``config.voxel_size``: over ``scene.bounds``, else over ``working_bounds``."""
+    if not isinstance(scene, Scene):
+        raise ShapeError(f"scene: expected a torchseg.Scene, got {type(scene).__name__}")
+    bounds = scene.bounds
+    if bounds is None:
+        bounds = working_bounds(scene.cameras, scene.silhouettes, scene.points3d, config=config)
+    return VoxelGrid.from_bounds(bounds[0], bounds[1], config.voxel_size)
+
+
+def working_bounds(cameras: Cameras, silhouettes: torch.Tensor, points: torch.Tensor | None = None,
+                   margin: float = 0.05, cells: int = 64, min_view_fraction: float = 0.5,
+                   config: HullConfig = HullConfig()) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """World box ((x0, y0, z0), (x1, y1, z1)) that holds the object, for scenes without bounds.
+
+    Silhouettes (C, H, W) or (F, C, H, W) bool; points (N, 3) or (F, N, 3), NaN where missing.
+
+    The point the cameras look at is where their optical axes pass closest to each other
+    (least squares). A search box spans the camera centres and that point widened on
+    every axis by the median camera distance to it. The box is cut into ``cells`` voxels
+    along its longest side, and a cell is dropped where the coarse cell test of ``carve``
+    proves that no point in it can be in the hull in any frame; so the box of the cells
+    left holds the hull at any voxel size, thin parts included. The test uses the hull's
+    rule with ``min_views`` raised to ``min_view_fraction`` of the cameras: the object is
+    in view of most cameras, while near the rig, where only a few views overlap,
+    "abstain" keeps their cones running off away from the object. Finite 3-D points are
+    added and the box is grown by ``margin`` metres on every side.
+    """
+    if not isinstance(cells, int) or isinstance(cells, bool) or cells < 1:
+        raise ConfigError(f"cells: expected an integer >= 1, got {cells!r}")
+    if not (isinstance(margin, (int, float)) and margin >= 0 and math.isfinite(margin)):
+        raise ConfigError(f"margin: expected a finite number >= 0, got {margin!r}")
+    if not (isinstance(min_view_fraction, (int, float)) and 0 <= min_view_fraction <= 1):
+        raise ConfigError(f"min_view_fraction: expected a number in [0, 1], got {min_view_fraction!r}")
+    sil = _check_silhouettes(cameras, silhouettes)
+    if points is not None:
+        check_shape("points", points, ("*", "N", 3))
+    cams = cameras.to(sil.device)
+    centres = cams.centres().double()  # (C, 3)
+    axes = cams.R[:, 2, :].double()  # (C, 3) optical axes in world coordinates
+    normal = torch.eye(3, dtype=torch.float64, device=sil.device) - axes[:, :, None] * axes[:, None, :]  # (C, 3, 3)
+    A = normal.sum(0)
+    if float(torch.linalg.eigvalsh(A)[0]) < 1e-3 * len(cams):
+        raise SceneError("scene.json", "bounds", "the cameras' optical axes are (nearly) parallel, so the region "
+                         "they look at is undefined; give the working volume as bounds")
+    target = torch.linalg.solve(A, (normal @ centres[:, :, None]).sum(0))[:, 0]  # (3,)
+    reach = (centres - target).norm(dim=-1).median()
+    lo = torch.minimum(centres.min(0).values, target - reach)
+    hi = torch.maximum(centres.max(0).values, target + reach)
+    size = float((hi - lo).max()) / cells
+    shape = tuple(max(1, math.ceil(float(e) / size)) for e in hi - lo)
+    search = VoxelGrid(tuple(float(v) + size / 2 for v in lo), size, shape)
+
+    views = max(config.min_views, math.ceil(min_view_fraction * len(cams)))
+    rig = _Rig(cams, search, replace(config, min_views=views))
+    kept = torch.zeros(search.numel, dtype=torch.bool, device=sil.device)
+    for frames in _frame_batches(sil, config):
+        sat = _summed_area(sil[frames])
+        for cells_x in _slabs(rig, search, 1, frames, config):
+            index, _, empty = _classify_cells(rig, sat, search, 1, cells_x, config)
+            kept[index] |= ~empty.all(0)
+    box_lo, box_hi = [], []
+    if bool(kept.any()):
+        ijk = _unravel(kept.nonzero()[:, 0], search.shape)  # (V, 3)
+        box_lo.append(search.index_to_world(ijk.min(0).values.double() - 0.5))
+        box_hi.append(search.index_to_world(ijk.max(0).values.double() + 0.5))
+        last = torch.tensor(shape, device=ijk.device) - 1
+        if bool((ijk.min(0).values == 0).any()) or bool((ijk.max(0).values == last).any()):
+            warnings.warn("working_bounds: the hull reaches the edge of the search box around the cameras; "
+                          "the object may extend beyond it", stacklevel=2)
+    if points is not None:
+        p = points.reshape(-1, 3).to(sil.device, torch.float64)
+        p = p[torch.isfinite(p).all(-1)]
+        if len(p):
+            box_lo.append(p.min(0).values)
+            box_hi.append(p.max(0).values)
+    if not box_lo:
+        warnings.warn("working_bounds: no camera sees the object and no 3-D point is given; "
+                      "returning the search box around the cameras", stacklevel=2)
+        box_lo, box_hi = [lo], [hi]
+    out_lo = torch.stack(box_lo).min(0).values - margin
+    out_hi = torch.stack(box_hi).max(0).values + margin
+    return tuple(float(v) for v in out_lo), tuple(float(v) for v in out_hi)
+
+
+# the exact voxel test --------------------------------------------------------------------
+
+
+class _Rig:
+    """Cameras on the silhouettes' device, in the working dtype, with what projection needs."""
+
+    def __init__(self, cameras: Cameras, grid: VoxelGrid, config: HullConfig):
+        self.cameras = cameras
+        self.dtype = cameras.dtype if cameras.dtype == torch.float64 else torch.float32
+        dev = cameras.device
+        self.R = cameras.R.to(self.dtype)
+        self.t = cameras.t.to(self.dtype)
+        self.K = cameras.K.to(self.dtype)
+        self.dist = cameras.dist.to(self.dtype) if cameras.has_distortion else None
+        self.H, self.W = cameras.image_size
+        wh = torch.tensor(cameras.resolution, device=dev, dtype=self.dtype)  # (C, 2)
+        self.last_u = (wh[:, 0] - 1)[:, None]  # (C, 1) last pixel column of each camera
+        self.last_v = (wh[:, 1] - 1)[:, None]
+        self.C = len(cameras)
+        self.needed = max(config.min_views, self.C) if config.outside_image == "empty" else config.min_views
+        self.tolerance = max(config.max_disagreeing_views, 0)
+        scale = max(max(abs(o) for o in grid.origin), max(abs(u) for u in grid.upper))
+        self.depth_tol = _DEPTH_TOLERANCE * (1.0 + scale + float(self.t.abs().max()))
+
+    def project(self, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """World points X (n, 3) -> pixel columns u (C, n), rows v (C, n), depths (C, n).
+
+        The arithmetic of ``Cameras.project``, with the rigid transform written out term by
+        term instead of a matmul: BLAS rounds a row differently depending on the chunk it
+        sits in, and ``carve`` must reproduce ``carve_dense`` bit for bit.
+        """
+        R, t = self.R, self.t
+        x, y, z = (X[:, 0] * R[:, i, 0, None] + X[:, 1] * R[:, i, 1, None] + X[:, 2] * R[:, i, 2, None]
+                   + t[:, i, None] for i in range(3))  # (C, n) each
+        zs = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
+        xn, yn = x / zs, y / zs
+        K = self.K
+        u = xn * K[:, 0, 0, None] + K[:, 0, 2, None] + yn * K[:, 0, 1, None]  # skew acts on u only
+        v = yn * K[:, 1, 1, None] + K[:, 1, 2, None]
+        if self.dist is not None:
+            uv = distort_points(torch.stack([u, v], -1), K, self.dist)  # (C, n, 2)
+            u, v = uv[..., 0], uv[..., 1]
+        return u, v, z
+
+
+def _voxel_occupancy(rig: _Rig, flat_sil: torch.Tensor, grid: VoxelGrid, ijk: torch.Tensor,
+                     config: HullConfig) -> torch.Tensor:
+    """The exact rule at voxel centres ijk (n, 3) long, for flat silhouettes (F, C*H*W): (F, n) bool."""
+    centres = grid.origin_tensor(ijk.device, rig.dtype) + grid.voxel_size * ijk.to(rig.dtype)  # (n, 3)
+    u, v, z = rig.project(centres)
+    u, v = torch.round(u), torch.round(v)
+    seen = (z > 0) & (u >= 0) & (u <= rig.last_u) & (v >= 0) & (v <= rig.last_v)  # (C, n); NaN is unseen
+    camera = torch.arange(rig.C, device=ijk.device)[:, None] * (rig.H * rig.W)
+    zero = torch.zeros_like(u)
+    pixel = camera + torch.where(seen, v, zero).long() * rig.W + torch.where(seen, u, zero).long()  # (C, n)
+    inside = flat_sil[:, pixel] & seen  # (F, C, n)
+    n_seen = seen.sum(0)  # (n,)
+    n_out = n_seen - inside.sum(1)  # (F, n)
+    return (n_seen >= rig.needed) & (n_out <= rig.tolerance)
+
+
+# the coarse cell test --------------------------------------------------------------------
+
+
+def _carve_coarse_to_fine(cameras, silhouettes, grid, config):
+    """``carve``, also returning how many voxels were tested one by one."""
+    if not isinstance(config, HullConfig):
+        raise ConfigError(f"config: expected a HullConfig, got {type(config).__name__}")
+    if config.coarse_factor == 1:
+        return carve_dense(cameras, silhouettes, grid, config), grid.numel
+    rig, sil, single = _prepare(cameras, silhouettes, grid, config)
+    f = config.coarse_factor
+    dev = sil.device
+    F = sil.shape[0]
+    X, Y, Z = grid.shape
+    cshape = tuple(-(-s // f) for s in grid.shape)
+    n_cells = cshape[0] * cshape[1] * cshape[2]
+    out = torch.zeros(F, X, Y, Z, dtype=torch.bool, device=dev)
+    refined = 0
+    offsets = _unravel(torch.arange(f**3, device=dev), (f, f, f))  # (f^3, 3) voxels of a cell
+    for frames in _frame_batches(sil, config):
+        Fb = frames.stop - frames.start
+        sat = _summed_area(sil[frames])
+        full = torch.zeros(Fb, n_cells, dtype=torch.bool, device=dev)
+        undecided = torch.zeros(n_cells, dtype=torch.bool, device=dev)
+        for cells_x in _slabs(rig, grid, f, frames, config):
+            index, occupied, empty = _classify_cells(rig, sat, grid, f, cells_x, config)
+            full[:, index] = occupied
+            undecided[index] = ~(occupied | empty).all(0)
+        fine = full.reshape(Fb, *cshape)
+        for axis in (1, 2, 3):
+            fine = fine.repeat_interleave(f, dim=axis)
+        out[frames] = fine[:, :X, :Y, :Z]
+
+        flat_out = out.view(F, -1)
+        flat_sil = sil[frames].reshape(Fb, -1)
+        todo = _unravel(undecided.nonzero()[:, 0], cshape)  # (M, 3) coarse indices
+        step = max(1, _voxels_per_chunk(config, rig.C, Fb, rig.dtype) // f**3)
+        for start in range(0, len(todo), step):
+            ijk = (todo[start:start + step, None, :] * f + offsets).reshape(-1, 3)  # (m f^3, 3)
+            ijk = ijk[(ijk < torch.tensor(grid.shape, device=dev)).all(-1)]
+            flat = (ijk[:, 0] * Y + ijk[:, 1]) * Z + ijk[:, 2]
+            flat_out[frames, flat] = _voxel_occupancy(rig, flat_sil, grid, ijk, config)
+            refined += len(ijk)
+    return (out[0] if single else out), refined
+
+
+def _classify_cells(rig: _Rig, sat: torch.Tensor, grid: VoxelGrid, f: int, cells_x: range,
+                    config: HullConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Settle the cells of the coarse x-slab ``cells_x`` where the footprint bounds allow.
+
+    sat: summed-area tables (Fb, C*(H+1)*(W+1)) int32. Returns the flat coarse indices
+    (n,) of the slab's cells and, per frame, whether each is surely occupied and surely
+    empty (Fb, n) bool.
+    """
+    dev = sat.device
+    cX, cY, cZ = (-(-s // f) for s in grid.shape)
+    a0, nx = cells_x.start, len(cells_x)
+    # Lattice of cell corners at fine coordinates f*c - 1/2, one extra layer on every side
+    # for the second differences; the corner box of a cell holds all its voxel centres.
+    axes = [torch.arange(s - 1, s + n + 2, device=dev, dtype=rig.dtype) * f - 0.5
+            for s, n in ((a0, nx), (0, cY), (0, cZ))]
+    lattice = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)  # (nx+3, cY+3, cZ+3, 3)
+    world = grid.origin_tensor(dev, rig.dtype) + grid.voxel_size * lattice.reshape(-1, 3)
+    u, v, z = rig.project(world)
+    shape = (rig.C, nx + 3, cY + 3, cZ + 3)
+    uv = torch.stack([u, v], 1).reshape(rig.C, 2, *shape[1:])  # (C, 2, nx+3, cY+3, cZ+3)
+    z = z.reshape(shape)
+
+    inner = uv[:, :, 1:-1, 1:-1, 1:-1]  # (C, 2, nx+1, cY+1, cZ+1) the cells' corners
+    curvature = 0
+    for axis in (2, 3, 4):
+        second = (uv.narrow(axis, 2, uv.shape[axis] - 2) - 2 * uv.narrow(axis, 1, uv.shape[axis] - 2)
+                  + uv.narrow(axis, 0, uv.shape[axis] - 2)).abs().amax(1)  # (C, ...) max over u, v
+        second = _trim(second, axis - 1)  # keep the inner corners on the other two axes
+        curvature = curvature + _pool(second, torch.maximum)
+    margin = config.coarse_margin_px + _CURVATURE_SAFETY * curvature  # (C, nx, cY, cZ)
+    lo = _pool(inner, torch.minimum) - margin[:, None]  # (C, 2, nx, cY, cZ)
+    hi = _pool(inner, torch.maximum) + margin[:, None]
+    zc = z[:, 1:-1, 1:-1, 1:-1]
+    front = _pool(zc, torch.minimum) > rig.depth_tol  # (C, nx, cY, cZ)
+    behind = _pool(zc, torch.maximum) < -rig.depth_tol
+    lo, hi = torch.round(lo).flatten(2), torch.round(hi).flatten(2)  # (C, 2, n) pixel range of the cell
+    front = front.flatten(1) & torch.isfinite(lo).all(1) & torch.isfinite(hi).all(1)
+    behind = behind.flatten(1)
+
+    last = torch.stack([rig.last_u, rig.last_v], 1)  # (C, 2, 1)
+    inside = front & ((lo >= 0) & (hi <= last)).all(1)  # whole box on the image
+    outside = front & ((hi < 0) | (lo > last)).any(1)  # box off the image
+    zero = torch.zeros_like(lo)
+    lo = torch.where(front[:, None], torch.minimum(torch.maximum(lo, zero), last), zero).long()
+    hi = torch.where(front[:, None], torch.minimum(torch.maximum(hi, zero), last), zero).long()
+    count, area = _box_counts(sat, rig, lo, hi)  # (Fb, C, n), (C, n)
+    empty_box = count == 0
+    full_box = count == area
+
+    # Bounds, over the cell's voxels, on each camera's seeing, outside and inside votes.
+    on_image = front & ~outside  # (C, n) the reachable pixels are the clipped box
+    seen_lo = inside
+    seen_hi = ~(behind | outside)
+    out_lo = inside & empty_box  # (Fb, C, n)
+    out_hi = seen_hi & ~(on_image & full_box)
+    in_hi = seen_hi & ~(on_image & empty_box)
+    need, tol = rig.needed, rig.tolerance
+    occupied = (seen_lo.sum(0) >= need) & (out_hi.sum(1) <= tol)  # (Fb, n)
+    # An occupied voxel has >= need seeing cameras, <= tol of them outside, so >= need - tol inside.
+    empty = (seen_hi.sum(0) < need) | (out_lo.sum(1) > tol) | (in_hi.sum(1) < need - tol)
+
+    ci = torch.arange(a0, a0 + nx, device=dev)[:, None, None]
+    cj = torch.arange(cY, device=dev)[None, :, None]
+    ck = torch.arange(cZ, device=dev)[None, None, :]
+    index = ((ci * cY + cj) * cZ + ck).reshape(-1)
+    return index, occupied, empty
+
+
+def _box_counts(sat: torch.Tensor, rig: _Rig, lo: torch.Tensor, hi: torch.Tensor):
+    """Object pixels (Fb, C, n) in the inclusive pixel boxes lo..hi (C, 2, n) long, and their areas (C, n)."""
+    W1 = rig.W + 1
+    base = torch.arange(rig.C, device=lo.device)[:, None] * ((rig.H + 1) * W1)  # (C, 1)
+    u0, v0, u1, v1 = lo[:, 0], lo[:, 1], hi[:, 0] + 1, hi[:, 1] + 1
+
+    def at(uu, vv):
+        return sat[:, base + vv * W1 + uu]  # (Fb, C, n)
+
+    count = at(u1, v1) - at(u0, v1) - at(u1, v0) + at(u0, v0)
+    return count, (u1 - u0) * (v1 - v0)
+
+
+def _summed_area(sil: torch.Tensor) -> torch.Tensor:
+    """Summed-area tables of silhouettes (Fb, C, H, W) bool, flat (Fb, C*(H+1)*(W+1)) int32.
+
+    Entry [v, u] counts the object pixels in rows < v and columns < u.
+    """
+    Fb, C, H, W = sil.shape
+    table = torch.zeros(Fb, C, H + 1, W + 1, dtype=torch.int32, device=sil.device)
+    table[:, :, 1:, 1:] = sil.to(torch.int32).cumsum(2, dtype=torch.int32).cumsum(3, dtype=torch.int32)
+    return table.reshape(Fb, -1)
+
+
+def _pool(t: torch.Tensor, op) -> torch.Tensor:
+    """Reduce each 2x2x2 block of neighbouring lattice values in the last three dims: (..., a, b, c) -> (..., a-1, b-1, c-1)."""
+    for axis in (-3, -2, -1):
+        n = t.shape[axis] - 1
+        t = op(t.narrow(axis, 0, n), t.narrow(axis, 1, n))
+    return t
+
+
+def _trim(t: torch.Tensor, keep: int) -> torch.Tensor:
+    """Drop the outer layer of t (C, a, b, c) on the two lattice axes other than ``keep`` (1, 2 or 3)."""
+    for axis in (1, 2, 3):
+        if axis != keep:
+            t = t.narrow(axis, 1, t.shape[axis] - 2)
+    return t
+
+
+# plumbing --------------------------------------------------------------------------------
+
+
+def _check_silhouettes(cameras: Cameras, silhouettes: torch.Tensor) -> torch.Tensor:
+    """Silhouettes (C, H, W) or (F, C, H, W) bool, checked, as (F, C, H, W)."""
+    if not isinstance(cameras, Cameras):
+        raise ShapeError(f"cameras: expected torchseg.Cameras, got {type(cameras).__name__}")
+    C = len(cameras)
+    H, W = cameras.image_size
+    if not isinstance(silhouettes, torch.Tensor) or silhouettes.dim() not in (3, 4):
+        got = tuple(silhouettes.shape) if isinstance(silhouettes, torch.Tensor) else type(silhouettes).__name__
+        raise ShapeError(f"silhouettes: expected shape (C, H, W) or (F, C, H, W) = (?, {C}, {H}, {W}), got {got}")
+    check_shape("silhouettes", silhouettes, (None,) * (silhouettes.dim() - 3) + (C, H, W))
+    if silhouettes.dtype != torch.bool:
+        raise ShapeError(f"silhouettes: expected dtype torch.bool, got {silhouettes.dtype}")
+    return silhouettes if silhouettes.dim() == 4 else silhouettes[None]
+
+
+def _prepare(cameras, silhouettes, grid, config):
+    if not isinstance(config, HullConfig):
+        raise ConfigError(f"config: expected a HullConfig, got {type(config).__name__}")
+    if not isinstance(grid, VoxelGrid):
+        raise ShapeError(f"grid: expected a torchseg.VoxelGrid, got {type(grid).__name__}")
+    single = isinstance(silhouettes, torch.Tensor) and silhouettes.dim() == 3
+    sil = _check_silhouettes(cameras, silhouettes)
+    return _Rig(cameras.to(sil.device), grid, config), sil, single
+
+
+def _voxels_per_chunk(config: HullConfig, C: int, F: int, dtype: torch.dtype) -> int:
+    """Voxels per chunk: projection floats and indices per camera, gathered bools and counts per frame."""
+    itemsize = torch.finfo(dtype).bits // 8
+    per_voxel = C * (_PROJECTION_FLOATS * itemsize + 8) + F * (2 * C + 9)
+    return max(1, config.chunk_bytes // per_voxel)
+
+
+def _frame_batches(sil: torch.Tensor, config: HullConfig) -> list[slice]:
+    """Frame slices whose summed-area tables take at most half the memory budget."""
+    F, C, H, W = sil.shape
+    per_frame = 4 * C * (H + 1) * (W + 1)
+    step = max(1, config.chunk_bytes // (2 * per_frame))
+    return [slice(s, min(s + step, F)) for s in range(0, F, step)]
+
+
+def _slabs(rig: _Rig, grid: VoxelGrid, f: int, frames: slice, config: HullConfig) -> list[range]:
+    """Coarse x-ranges whose corner lattice and per-frame box counts fit the memory budget."""
+    cX, cY, cZ = (-(-s // f) for s in grid.shape)
+    itemsize = torch.finfo(rig.dtype).bits // 8
+    per_point = rig.C * (_PROJECTION_FLOATS * itemsize + 16 + 24 * (frames.stop - frames.start))
+    step = max(1, config.chunk_bytes // ((cY + 3) * (cZ + 3) * per_point) - 3)
+    return [range(s, min(s + step, cX)) for s in range(0, cX, step)]
+
+
+def _unravel(flat: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
+    """Flat indices (n,) into a C-ordered (X, Y, Z) array -> indices (n, 3) long."""
+    _, Y, Z = shape
+    return torch.stack([flat // (Y * Z), (flat // Z) % Y, flat % Z], -1)

@@ -1,0 +1,289 @@
+"""Connected components of voxel masks in torch, and the component queries segmentation needs.
+
+The mask is cut into runs (maximal intervals of set voxels along the last, contiguous axis).
+Runs in neighbouring rows are joined when their intervals overlap, widened by one voxel for
+the offsets whose connectivity includes a step along the run axis. The run graph is then
+solved by min-label hooking with full pointer jumping (Shiloach-Vishkin style), which needs
+O(log runs) rounds whatever the shape, so a long thin serpentine needs no more rounds than a blob.
+The root of every component is its first run in C order, so labels come out numbered by
+first voxel in C order, exactly as ``scipy.ndimage.label`` numbers them. Everything runs on
+the input's device from the same code; scipy is never imported.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import torch
+
+from .errors import ConfigError, ShapeError, check_shape
+
+# Neighbouring rows, each as (dx, dy, widen), that a run's row reaches among the rows after it.
+# A run [s, e] in row (x, y) touches a run [s', e'] in row (x + dx, y + dy) when
+# s' <= e + widen and e' >= s - widen; the rows before are covered by symmetry.
+_ROW_OFFSETS: dict[int, tuple[tuple[int, int, int], ...]] = {
+    6: ((1, 0, 0), (0, 1, 0)),
+    18: ((1, 0, 1), (0, 1, 1), (1, 1, 0), (1, -1, 0)),
+    26: ((1, 0, 1), (0, 1, 1), (1, 1, 1), (1, -1, 1)),
+}
+# A 2-D (H, W) mask is labelled as (1, H, W); these 3-D connectivities give the planar ones.
+_PLANAR: dict[int, int] = {4: 6, 8: 26}
+
+# Bytes held per run-graph edge while a batch of edges is built and hooked (a dozen int64s).
+_BYTES_PER_EDGE = 96
+
+
+@dataclass(frozen=True)
+class LabellingConfig:
+    """Tunables of connected-component labelling."""
+
+    chunk_bytes: int = 256 * 2**20
+    """Memory budget (bytes) for one batch of run-adjacency edges; more edges are hooked in batches."""
+
+    def __post_init__(self):
+        if self.chunk_bytes < _BYTES_PER_EDGE:
+            raise ConfigError(f"chunk_bytes: expected at least {_BYTES_PER_EDGE}, got {self.chunk_bytes}")
+
+
+def connected_components(
+    mask: torch.Tensor, connectivity: int = 26, config: LabellingConfig | None = None
+) -> tuple[torch.Tensor, int]:
+    """Label the connected components of a voxel mask.
+
+    Args:
+        mask: (X, Y, Z) bool, or (H, W) bool. Not modified; pass ``mask != 0`` for other dtypes.
+        connectivity: 6, 18 or 26 for a 3-D mask (face, edge, vertex neighbours); 4 or 8 for 2-D.
+        config: memory budget for the run graph; defaults to ``LabellingConfig()``.
+
+    Returns:
+        labels: same shape as ``mask``, int32 (int64 past 2**31 voxels), 0 on background and
+            1..n on the components, numbered by their first voxel in C order (as scipy does).
+        n: the number of components.
+    """
+    if not isinstance(mask, torch.Tensor):
+        raise ShapeError(f"mask: expected a torch.Tensor of shape (X, Y, Z), got {type(mask).__name__}")
+    if mask.dtype != torch.bool:
+        raise ShapeError(f"mask: expected dtype torch.bool (pass mask != 0), got {mask.dtype}")
+    if mask.dim() == 3:
+        valid = tuple(_ROW_OFFSETS)
+        volume = mask
+    elif mask.dim() == 2:
+        valid = tuple(_PLANAR)
+        volume = mask.unsqueeze(0)
+    else:
+        raise ShapeError(f"mask: expected shape (X, Y, Z) or (H, W), got {tuple(mask.shape)}")
+    if connectivity not in valid:
+        raise ConfigError(
+            f"connectivity: expected one of {valid} for a {mask.dim()}-D mask, got {connectivity!r}"
+        )
+    offsets = _ROW_OFFSETS[_PLANAR.get(connectivity, connectivity)]
+    config = config or LabellingConfig()
+
+    X, Y, Z = volume.shape
+    numel = X * Y * Z
+    label_dtype = torch.int32 if numel < 2**31 - 1 else torch.int64
+    if numel == 0:
+        return torch.zeros(mask.shape, dtype=label_dtype, device=mask.device), 0
+
+    row, start, stop = _runs(volume.reshape(X * Y, Z))  # (M,) each; a run covers [start, stop)
+    if row.numel() == 0:
+        return torch.zeros(mask.shape, dtype=label_dtype, device=mask.device), 0
+    parent = torch.arange(row.numel(), device=mask.device)
+    max_edges = max(1, config.chunk_bytes // _BYTES_PER_EDGE)
+    for lo, hi in _edge_batches(row, start, stop, (X, Y, Z), offsets, max_edges):
+        parent = _hook_and_compress(parent, lo, hi)
+
+    is_root = parent == torch.arange(parent.numel(), device=parent.device)
+    n = int(is_root.sum())
+    run_label = torch.cumsum(is_root, 0, dtype=label_dtype)[parent]  # (M,) roots are first runs, in C order
+
+    # Paint runs back: +label at each run's first voxel, -label just past its last, then a prefix sum.
+    flat = torch.zeros(numel + 1, dtype=label_dtype, device=mask.device)
+    flat.index_add_(0, row * Z + start, run_label)
+    flat.index_add_(0, row * Z + stop, -run_label)
+    flat.cumsum_(0)
+    return flat[:numel].view(mask.shape), n
+
+
+def components_touching(labels: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
+    """The voxels of every component that holds a seed.
+
+    Args:
+        labels: (X, Y, Z) integer labels from ``connected_components`` (0 is background).
+        seeds: (X, Y, Z) bool mask, or (P, 3) integer voxel indices; seeds on background are ignored.
+
+    Returns:
+        (X, Y, Z) bool, True on every voxel of a component that contains at least one seed.
+    """
+    if not isinstance(labels, torch.Tensor):
+        raise ShapeError(f"labels: expected a torch.Tensor of shape (X, Y, Z), got {type(labels).__name__}")
+    if not isinstance(seeds, torch.Tensor):
+        raise ShapeError(
+            f"seeds: expected a torch.Tensor (X, Y, Z) bool or (P, 3) int, got {type(seeds).__name__}"
+        )
+    if labels.dtype.is_floating_point or labels.dtype.is_complex or labels.dtype == torch.bool:
+        raise ShapeError(f"labels: expected an integer dtype, got {labels.dtype}")
+    if seeds.dtype == torch.bool:
+        if seeds.shape != labels.shape:
+            raise ShapeError(
+                f"seeds: expected a bool mask of the labels' shape {tuple(labels.shape)}, "
+                f"got {tuple(seeds.shape)}"
+            )
+        seed_labels = labels[seeds.to(labels.device)]
+    else:
+        check_shape("seeds", seeds, ("P", labels.dim()))
+        if seeds.dtype.is_floating_point or seeds.dtype.is_complex:
+            raise ShapeError(f"seeds: expected integer voxel indices or a bool mask, got {seeds.dtype}")
+        seeds = seeds.to(labels.device, torch.int64)
+        size = torch.tensor(labels.shape, device=labels.device)
+        if seeds.numel() and bool(((seeds < 0) | (seeds >= size)).any()):
+            bad = seeds[((seeds < 0) | (seeds >= size)).any(1)][0].tolist()
+            raise ShapeError(f"seeds: expected indices inside {tuple(labels.shape)}, got {bad}")
+        seed_labels = labels[tuple(seeds.unbind(1))]
+    n = int(labels.max()) if labels.numel() else 0
+    chosen = torch.zeros(n + 1, dtype=torch.bool, device=labels.device)
+    chosen[seed_labels] = True
+    chosen[0] = False
+    return chosen[labels]
+
+
+def component_sizes(labels: torch.Tensor, n: int) -> torch.Tensor:
+    """Voxel count of every label: (n + 1,) int64, entry 0 the background, entry k component k."""
+    if not isinstance(labels, torch.Tensor):
+        raise ShapeError(f"labels: expected a torch.Tensor of shape (X, Y, Z), got {type(labels).__name__}")
+    if labels.dtype.is_floating_point or labels.dtype.is_complex or labels.dtype == torch.bool:
+        raise ShapeError(f"labels: expected an integer dtype, got {labels.dtype}")
+    if n < 0:
+        raise ShapeError(f"n: expected a count >= 0, got {n}")
+    flat = labels.reshape(-1)
+    if flat.numel() and (int(flat.min()) < 0 or int(flat.max()) > n):
+        raise ShapeError(f"labels: expected values in 0..{n}, got {int(flat.min())}..{int(flat.max())}")
+    return torch.bincount(flat, minlength=n + 1)
+
+
+def _runs(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Runs of a (R, Z) bool array: row (M,), start (M,) and stop (M,), sorted in C order."""
+    R, Z = rows.shape
+    pad = torch.zeros(R, 1, dtype=torch.int8, device=rows.device)
+    # +1 where a run starts, -1 one past where it ends; nonzero() lists them alternately in C order.
+    edges = torch.diff(rows.view(torch.int8), dim=1, prepend=pad, append=pad)  # (R, Z + 1)
+    where = torch.nonzero(edges.view(-1)).squeeze(1).view(-1, 2)  # (M, 2)
+    row = torch.div(where[:, 0], Z + 1, rounding_mode="floor")
+    start = where[:, 0] - row * (Z + 1)
+    stop = where[:, 1] - row * (Z + 1)
+    return row, start, stop
+
+
+def _edge_batches(
+    row: torch.Tensor,
+    start: torch.Tensor,
+    stop: torch.Tensor,
+    shape: tuple[int, int, int],
+    offsets: tuple[tuple[int, int, int], ...],
+    max_edges: int,
+) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """Edges (a, b) between touching runs, a < b in C order, in batches of about ``max_edges``.
+
+    Runs are also taken ``max_edges`` at a time, so that no temporary outgrows the batch budget.
+    """
+    X, Y, Z = shape
+    R, M = X * Y, row.numel()
+    device = row.device
+    # Row-major keys; a stride of Z + 2 keeps positions widened by one inside their own row.
+    # The sentinels stand for -inf and +inf, so that a guess at either end can be checked.
+    stride = Z + 2
+    low, high = torch.tensor([-1], device=device), torch.tensor([R * stride], device=device)
+    key_start = torch.cat([low, row * stride + start + 1, high])  # (M + 2,)
+    key_end = torch.cat([low, row * stride + stop, high])  # last voxel (stop - 1), + 1
+    row_count = torch.bincount(row, minlength=R)  # (R,)
+    row_first = torch.cumsum(row_count, 0) - row_count
+    rank = torch.arange(M, device=device) - row_first[row]  # (M,) place of each run in its row
+    row_ids = torch.arange(R, device=device)
+    row_x = torch.div(row_ids, Y, rounding_mode="floor")
+    row_y = row_ids - row_x * Y
+    pending: list[tuple[torch.Tensor, torch.Tensor]] = []
+    pending_edges = 0
+    for dx, dy, widen in offsets:
+        # Per row (R,): where its target row's runs begin and end, and how far its keys shift.
+        target = row_ids + (dx * Y + dy)
+        live = (row_x + dx < X) & (row_y + dy >= 0) & (row_y + dy < Y)
+        target = torch.where(live, target, 0)
+        live &= row_count[target] > 0
+        target_first, target_end = row_first[target], row_first[target] + row_count[target]
+        shift = (target - row_ids) * stride
+        sources = live[row].nonzero().squeeze(1)  # the runs that may touch something
+        for chunk in range(0, sources.numel(), max_edges):
+            source = sources[chunk:chunk + max_edges]  # (M',)
+            source_row = row[source]
+            begin, end, move = target_first[source_row], target_end[source_row], shift[source_row]
+            # The touching runs of the target row are the slice [first, last) of the sorted runs.
+            # Neighbouring rows mostly repeat each other's runs, so guess the run of equal rank.
+            guess = torch.minimum(begin + rank[source], end)
+            first = _search(key_end, key_start[source + 1] + move - widen, guess, right=False)
+            guess = torch.minimum(first + 1, end)
+            last = _search(key_start, key_end[source + 1] + move + widen, guess, right=True)
+            for a, b in _expand(source, first, (last - first).clamp_min(0), max_edges):
+                pending.append((a, b))
+                pending_edges += a.numel()
+                if pending_edges >= max_edges:
+                    yield torch.cat([p[0] for p in pending]), torch.cat([p[1] for p in pending])
+                    pending, pending_edges = [], 0
+    if pending:
+        yield torch.cat([p[0] for p in pending]), torch.cat([p[1] for p in pending])
+
+
+def _expand(
+    source: torch.Tensor, first: torch.Tensor, count: torch.Tensor, max_edges: int
+) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """Edges (source[i], first[i] + j) for j < count[i], (M',) each, in pieces of about ``max_edges``."""
+    ends = torch.cumsum(count, 0)  # (M',)
+    total = int(ends[-1])
+    # Cut where the running edge count crosses a multiple of max_edges.
+    marks = torch.arange(max_edges, max(total, max_edges), max_edges, device=source.device)
+    bounds = [0, *torch.searchsorted(ends, marks).tolist(), source.numel()]
+    for r0, r1 in zip(bounds[:-1], bounds[1:], strict=True):
+        local = count[r0:r1]
+        local_ends = ends[r0:r1] - (ends[r0 - 1] if r0 else 0)
+        num = int(local_ends[-1]) if r1 > r0 else 0
+        if num:
+            pick = torch.repeat_interleave(torch.arange(r0, r1, device=source.device), local, output_size=num)
+            within = torch.arange(num, device=source.device) - (local_ends - local)[pick - r0]
+            yield source[pick], first[pick] + within
+
+
+def _search(padded: torch.Tensor, query: torch.Tensor, guess: torch.Tensor, right: bool) -> torch.Tensor:
+    """``searchsorted(padded[1:-1], query, right=right)`` (M,), starting from a guess (M,).
+
+    ``padded`` is the sorted keys between a -inf and a +inf sentinel; a guess g is the answer
+    iff padded[g] < query <= padded[g + 1] (<= and < for ``right``); only wrong guesses are searched.
+    """
+    below, above = padded[guess], padded[guess + 1]
+    ok = (below <= query) & (query < above) if right else (below < query) & (query <= above)
+    wrong = (~ok).nonzero().squeeze(1)
+    if wrong.numel():
+        guess = guess.clone()
+        guess[wrong] = torch.searchsorted(padded[1:-1], query[wrong], right=right)
+    return guess
+
+
+def _hook_and_compress(parent: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Merge the trees of a flat forest ``parent`` (M,) along edges (a, b); returns it flat again.
+
+    Every round hooks each root onto the smallest root it has an edge to, then jumps pointers
+    until every node points at its root. A tree that cannot hook (its root is the smallest
+    around) is hooked into by a neighbour or can hook in the next round, so the number of
+    trees with outside edges halves every two rounds: O(log M) rounds, none per path length.
+    """
+    while True:
+        ra, rb = parent[a], parent[b]
+        open_ = ra != rb
+        if not bool(open_.any()):
+            return parent
+        a, b, ra, rb = a[open_], b[open_], ra[open_], rb[open_]
+        parent = parent.scatter_reduce(0, torch.maximum(ra, rb), torch.minimum(ra, rb), reduce="amin")
+        while True:
+            jumped = parent[parent]
+            if torch.equal(jumped, parent):
+                break
+            parent = jumped

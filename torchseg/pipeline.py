@@ -1,0 +1,96 @@
+"""The method end to end: ``run(scene, config) -> RunResult``, no I/O.
+
+1. visual hull of every frame (``hull``),
+2. 3-D tracks of the observation points (``triangulation``),
+3. frame after frame from the reference: point clusters by rigidity (``clustering``),
+   each segment's rigid motion (``motion_search``), the reference volume segmented by
+   the voxels that move consistently with each segment (``segmentation``),
+4. joints and the kinematic tree (``kinematics``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import torch
+
+from . import clustering, hull, kinematics, segmentation, triangulation
+from .clustering import PointClusters
+from .config import Config
+from .errors import ShapeError
+from .grid import VoxelGrid
+from .kinematics import Kinematics
+from .scene import Scene
+from .segmentation import Segmentation
+from .triangulation import Tracks
+
+#: progress(stage, done, total): called as each stage advances
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """Everything a run computed (the run folder is written from this)."""
+
+    scene: Scene
+    config: Config
+    grid: VoxelGrid
+    hulls: torch.Tensor
+    """(F, X, Y, Z) bool visual hull of every frame"""
+    tracks: Tracks
+    clusters: PointClusters
+    segmentation: Segmentation
+    kinematics: Kinematics
+    history: tuple[dict, ...]
+    """per folded frame: frame, ambiguous_voxels, unassigned_voxels, segments, seconds"""
+    timings: dict[str, float]
+    """seconds per stage"""
+
+
+def run(scene: Scene, config: Config | None = None, progress: Progress | None = None) -> RunResult:
+    """Segment ``scene`` into rigid segments, their motions over every frame and their joints."""
+    if not isinstance(scene, Scene):
+        raise ShapeError(f"scene: expected a torchseg.Scene, got {type(scene).__name__}")
+    config = config or Config()
+    progress = progress or (lambda stage, done, total: None)
+    scene = scene.to(torch.device(config.device))
+    timings: dict[str, float] = {}
+    ref, F = scene.reference_frame, scene.frames
+
+    with _timed(timings, "hull"):
+        grid = hull.scene_grid(scene, config.hull)
+        hulls = hull.visual_hulls(scene, grid, config.hull)  # (F, X, Y, Z)
+    progress("hull", 1, 1)
+
+    with _timed(timings, "triangulation"):
+        tracks = triangulation.scene_tracks(scene, config.triangulation)  # (F, N, 3)
+    progress("triangulation", 1, 1)
+
+    with _timed(timings, "segmentation"):
+        clusters = clustering.cluster_points(tracks, [], ref, config.clustering)
+        state = segmentation.start(hulls[ref], grid, tracks, ref, clusters.clusters)
+        history = []
+        order = segmentation.frame_order(F, ref)
+        for done, k in enumerate(order, start=1):
+            t0 = time.perf_counter()
+            clusters = clustering.update_clusters(clusters, tracks, k, config.clustering)
+            state = segmentation.fold_frame(state, k, hulls[k], clusters.clusters, config.segmentation, config.motion)
+            history.append({"frame": k, **segmentation.counts(state), "seconds": time.perf_counter() - t0})
+            progress("segmentation", done, len(order))
+        seg = segmentation.relabel(segmentation.finish(state, hulls, config.segmentation, config.motion))
+
+    with _timed(timings, "kinematics"):
+        kin = kinematics.fit_kinematics(seg.resolved, grid, seg.motions, seg.segment_ids, config=config.kinematics)
+    progress("kinematics", 1, 1)
+
+    return RunResult(scene, config, grid, hulls, tracks, clusters, seg, kin, tuple(history), timings)
+
+
+@contextmanager
+def _timed(timings: dict, stage: str):
+    t0 = time.perf_counter()
+    yield
+    timings[stage] = time.perf_counter() - t0

@@ -1,0 +1,151 @@
+"""Command line: ``python -m torchseg.run [--scene DIR] [--out DIR] [--config FILE] ...``.
+
+Without ``--scene`` the ``arm`` preset (the original experiment) is generated and the
+run is written to ``runs/arm``. Exit codes: 0 success, 2 bad input (one line on stderr),
+130 interrupted; a failed run leaves no run folder behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m torchseg.run", description=__doc__.split("\n\n")[0])
+    p.add_argument("--scene", type=Path, help="scene folder (FORMAT.md or AMA layout); default: the arm preset")
+    p.add_argument("--preset", default="arm", help="synthetic preset to generate when --scene is not given")
+    p.add_argument("--size", default="full", choices=("small", "full"), help="size of the generated preset")
+    p.add_argument("--out", type=Path, help="run folder to write (default runs/<scene name>)")
+    p.add_argument("--config", type=Path, help="TOML file with the settings to change (see configs/default.toml)")
+    p.add_argument("--device", choices=("cpu", "cuda"), help="torch device (default: the config's, cpu)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one setting, e.g. --set hull.voxel_size=0.02 (repeatable)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from .errors import TorchsegError
+
+    try:
+        return _main(args)
+    except (TorchsegError, FileExistsError, FileNotFoundError, NotADirectoryError) as e:
+        print(f"torchseg: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("torchseg: interrupted; no run folder was written", file=sys.stderr)
+        return 130
+
+
+def _main(args) -> int:
+    import torch
+
+    from . import config as config_module
+    from . import pipeline
+    from .evaluate import score_run
+    from .outputs.run_folder import check_target, summary, write_run
+    from .scene import read_scene
+
+    overrides = list(args.overrides)
+    if args.device:
+        overrides.append(f"device={args.device}")
+    config = config_module.load(args.config, overrides)
+    if config.device == "cuda" and not torch.cuda.is_available():
+        from .errors import ConfigError
+
+        raise ConfigError("device: cuda was asked for but torch sees no CUDA device")
+
+    truth = None
+    if args.scene is None:
+        from .synthetic import make_scene
+
+        syn = make_scene(args.preset, args.size)
+        scene, truth = syn.scene, syn.truth
+        if "hull.voxel_size" not in " ".join(overrides) and args.config is None:
+            import dataclasses
+
+            config = dataclasses.replace(config, hull=dataclasses.replace(config.hull, voxel_size=syn.voxel_size))
+    else:
+        scene = read_scene(args.scene)
+        if (args.scene / "ground_truth" / "segments.json").exists():
+            from .synthetic import read_ground_truth
+
+            truth = read_ground_truth(args.scene, scene.point_ids)
+    out = check_target(args.out or Path("runs") / scene.name, args.overwrite)
+
+    bars = _Bars(disabled=args.quiet)
+    t0 = time.perf_counter()
+    result = pipeline.run(scene, config, progress=bars.update)
+    accuracy = score_run(result, truth) if truth is not None else None
+    write_run(result, out, overwrite=args.overwrite, accuracy=accuracy, progress=bars.output)
+    bars.close()
+    _print_summary(summary(result), result, accuracy, out, time.perf_counter() - t0)
+    return 0
+
+
+class _Bars:
+    """tqdm bars per stage, driven by the pipeline's progress callback."""
+
+    def __init__(self, disabled: bool):
+        from tqdm import tqdm
+
+        self._tqdm, self.disabled, self.bars = tqdm, disabled, {}
+
+    def update(self, stage: str, done: int, total: int) -> None:
+        bar = self.bars.get(stage)
+        if bar is None:
+            bar = self.bars[stage] = self._tqdm(total=total, desc=f"{stage:>13}", unit="frame" if total > 1 else "step",
+                                                disable=self.disabled, leave=True, file=sys.stderr)
+        bar.update(done - bar.n)
+        if done >= total:
+            bar.close()
+
+    def output(self, what: str) -> None:
+        bar = self.bars.get("outputs")
+        if bar is None:
+            bar = self.bars["outputs"] = self._tqdm(desc=f"{'outputs':>13}", unit="part", disable=self.disabled,
+                                                    file=sys.stderr)
+        bar.set_postfix_str(what)
+        bar.update(1)
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+
+
+def _print_summary(numbers: dict, result, accuracy, out: Path, seconds: float) -> None:
+    seg, kin = result.segmentation, result.kinematics
+    lines = [f"torchseg: {numbers['scene']}: {numbers['frames']} frames, {numbers['cameras']} cameras, "
+             f"{numbers['observation points']} points, grid {numbers['grid']} at {numbers['voxel size (m)']} m, "
+             f"{numbers['hull voxels (reference)']} hull voxels"]
+    lines.append(f"  {'id':>3} {'name':<18} {'points':>6} {'voxels':>7}  skipped frames")
+    for s, sid in enumerate(seg.segment_ids):
+        lines.append(f"  {sid:>3} {kin.names[s]:<18} {len(seg.segment_points[s]):>6} {seg.voxel_counts()[s]:>7}  "
+                     f"{list(seg.skipped[s]) or '-'}")
+    lines.append(f"  ambiguous {seg.ambiguous_voxels} voxels, unassigned {seg.unassigned_voxels}")
+    for j in kin.joints:
+        lines.append(f"  joint {j.parent}->{j.child}: {j.type:<12} centre "
+                     f"({', '.join(f'{v:+.3f}' for v in j.center)}) residual {j.residual_mm:.1f} mm")
+    lines.append("  seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items())
+                 + f"; total with outputs {seconds:.1f}")
+    if accuracy is not None:
+        ious = ", ".join(f"{r['name']} {r['iou']:.3f}" for r in accuracy["segments"])
+        lines.append(f"  vs ground truth: mean IoU {accuracy['mean_iou']:.3f} ({ious}); "
+                     f"ambiguous {100 * accuracy['ambiguous_fraction']:.1f}% of the hull")
+        if "max_rotation_deg" in accuracy:
+            lines.append(f"  motion error: max {accuracy['max_rotation_deg']:.2f} deg, "
+                         f"{accuracy['max_translation_mm']:.1f} mm; point clusters ARI {accuracy['cluster_ari']:.3f}")
+    lines.append(f"  wrote {out}")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

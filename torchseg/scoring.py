@@ -1,0 +1,315 @@
+"""Volume-overlap scores of K candidate rigid motions of a region, all at once.
+
+``score_rigid_motions`` is public and takes plain tensors, so that other torch projects
+can use it without torchseg's types. A region (V, 3) of world points is moved by each
+candidate ``R @ p + t``; the score is the (weighted) fraction of moved points that land
+inside a target occupancy (X, Y, Z) whose voxel [i, j, k] has its centre at
+``origin + voxel_size * (i, j, k)``.
+
+Conventions:
+
+- ``nearest``: a moved point is inside when the voxel whose cell
+  ``[i - 1/2, i + 1/2)`` (per axis, in voxel units) holds it is occupied: the index is
+  ``floor(x + 1/2)``, halves round up. Points outside the grid count as outside. Not
+  differentiable.
+- ``trilinear``: ``torch.nn.functional.grid_sample`` with ``align_corners=True``, so
+  normalised -1 and +1 are the *centres* of the first and last voxels (which matches the
+  voxel-centre convention exactly), and ``padding_mode="zeros"`` on a grid padded by one
+  empty voxel per side: a point half a voxel beyond the last centre samples half of it.
+  The grid axes are (X, Y, Z) = (D, H, W) of ``grid_sample``, so its sample coordinates are
+  given in the order (z, y, x). Differentiable in R and t.
+
+Internally a candidate becomes a 3 x 4 affine map from the region's centred points, kept
+in voxel units, to (padded) voxel indices; the target is flattened once so that a
+candidate-point evaluation costs 9 multiply-adds, a clamp and one gather. ``backend="eager"``
+runs this as a chain of tensor ops in cache-sized blocks; ``backend="compiled"`` fuses it
+into one kernel with ``torch.compile`` (about 5x faster on CPU, one compile of 10-30 s per
+process and dtype, eager fallback with a warning if compiling fails).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import torch
+import torch.nn.functional as F
+
+from .errors import ConfigError, ShapeError, check_finite, check_shape
+
+MODES = ("nearest", "trilinear")
+BACKENDS = ("eager", "compiled")
+#: Default memory budget of one chunk of intermediates.
+DEFAULT_CHUNK_BYTES = 256 * 2**20
+#: Default number of candidate-point evaluations per eager block: sized so a block's
+#: intermediates (about 40 bytes per evaluation) stay in a 2-4 MiB cache.
+DEFAULT_BLOCK_EVALUATIONS = 1 << 16
+
+# bytes of autograd-visible intermediates per evaluation of the trilinear path
+_TRILINEAR_BYTES = 64
+# the compiled kernel is traced with V and the candidate count as dynamic sizes; padding
+# both keeps them away from the sizes 0 and 1 that torch.compile specialises on
+_PAD_POINTS = 16
+_COMPILED_CANDIDATES = 64
+
+
+def score_rigid_motions(
+    points: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    occupancy: torch.Tensor,
+    origin,
+    voxel_size: float,
+    mode: str = "nearest",
+    weights: torch.Tensor | None = None,
+    *,
+    values: torch.Tensor | None = None,
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    backend: str = "eager",
+    block_evaluations: int = DEFAULT_BLOCK_EVALUATIONS,
+) -> torch.Tensor:
+    """Overlap scores (K,) of K candidate motions of a region with a target occupancy.
+
+    points (V, 3) world points of the region; R (K, 3, 3), t (K, 3) candidate motions
+    ``R @ p + t``; occupancy (X, Y, Z) bool, or float in [0, 1]; origin (3,) (tensor or
+    sequence) the world centre of voxel [0, 0, 0]; voxel_size in metres; weights (V,)
+    non-negative or None. Returns the weighted fraction of moved points inside, in the
+    dtype of ``points`` (0 for an empty region or zero total weight). With ``values`` (V,)
+    in [0, 1] (what each point should find, e.g. 1 inside the object and 0 just outside
+    it) the score is instead the agreement ``1 - sum w (s - v)^2 / sum w`` of the sampled
+    occupancies s with them, a rigid-registration score that also penalises the region's
+    surroundings moving into the target. ``mode`` is
+    ``"nearest"`` or ``"trilinear"`` (differentiable in R and t); conventions in the module
+    docstring. ``chunk_bytes`` bounds the memory of intermediates; ``backend`` is
+    ``"eager"`` or ``"compiled"`` (nearest only; trilinear always runs eagerly).
+    """
+    check_shape("points", points, ("V", 3))
+    check_shape("R", R, ("K", 3, 3))
+    check_shape("t", t, ("K", 3))
+    if R.shape[0] != t.shape[0]:
+        raise ShapeError(f"R (K, 3, 3) and t (K, 3) need the same K, got {tuple(R.shape)} and {tuple(t.shape)}")
+    if occupancy.ndim != 3:
+        raise ShapeError(f"occupancy: expected shape (X, Y, Z), got {tuple(occupancy.shape)}")
+    if not points.is_floating_point():
+        raise ShapeError(f"points: expected a floating dtype, got {points.dtype}")
+    origin = torch.as_tensor(origin, dtype=points.dtype, device=points.device)
+    check_shape("origin", origin, (3,))
+    if weights is not None:
+        check_shape("weights", weights, (points.shape[0],))
+    target = OccupancyTarget(occupancy, origin, voxel_size, dtype=points.dtype)
+    region = target.region(points, weights, values)
+    return region.score(R, t, mode, chunk_bytes=chunk_bytes, backend=backend, block_evaluations=block_evaluations)
+
+
+class OccupancyTarget:
+    """A target occupancy prepared once for many scoring calls (padded, flattened).
+
+    occupancy (X, Y, Z) bool or float in [0, 1]; origin (3,); voxel_size > 0. The tables
+    live on the occupancy's device in ``dtype``.
+    """
+
+    def __init__(self, occupancy: torch.Tensor, origin, voxel_size: float, dtype=torch.float32):
+        if not isinstance(occupancy, torch.Tensor) or occupancy.ndim != 3:
+            shape = tuple(occupancy.shape) if isinstance(occupancy, torch.Tensor) else type(occupancy).__name__
+            raise ShapeError(f"occupancy: expected shape (X, Y, Z), got {shape}")
+        if occupancy.dtype != torch.bool:
+            if not occupancy.is_floating_point():
+                raise ShapeError(f"occupancy: expected dtype bool or floating, got {occupancy.dtype}")
+            check_finite("occupancy", occupancy)
+            if occupancy.numel() and (occupancy.min() < 0 or occupancy.max() > 1):
+                lo, hi = float(occupancy.min()), float(occupancy.max())
+                raise ShapeError(f"occupancy: expected float values in [0, 1], got range [{lo}, {hi}]")
+        voxel_size = float(voxel_size)
+        if not (voxel_size > 0 and math.isfinite(voxel_size)):
+            raise ShapeError(f"voxel_size: expected a positive finite number, got {voxel_size}")
+        device = occupancy.device
+        self.origin = torch.as_tensor(origin, dtype=dtype, device=device).reshape(-1)
+        check_shape("origin", self.origin, (3,))
+        check_finite("origin", self.origin)
+        self.voxel_size = voxel_size
+        self.shape = tuple(int(s) for s in occupancy.shape)
+        self.dtype = dtype
+        # one empty voxel on every side: clamping an index onto it stands for "outside"
+        self.padded = F.pad(occupancy.to(dtype), (1, 1, 1, 1, 1, 1))  # (X+2, Y+2, Z+2)
+        self.table = self.padded.reshape(-1)
+        X, Y, Z = self.shape
+        self.strides = ((Y + 2) * (Z + 2), Z + 2, 1)
+        # flat indices are formed in floating point; exact while below 2^mantissa
+        if self.table.numel() >= 2 / torch.finfo(dtype).eps:
+            raise ShapeError(f"occupancy: grid of {self.table.numel()} padded voxels is too large for {dtype}")
+
+    @property
+    def device(self) -> torch.device:
+        return self.table.device
+
+    def region(self, points: torch.Tensor, weights: torch.Tensor | None = None,
+               values: torch.Tensor | None = None) -> ScoredRegion:
+        """Prepare region points (V, 3) (weights (V,), values (V,)) for scoring against this target."""
+        return ScoredRegion(self, points, weights, values)
+
+
+class ScoredRegion:
+    """Region points kept centred and in voxel units, for scoring candidate motions fast."""
+
+    def __init__(self, target: OccupancyTarget, points: torch.Tensor, weights: torch.Tensor | None,
+                 values: torch.Tensor | None = None):
+        check_shape("points", points, ("V", 3))
+        check_finite("points", points)
+        dtype, device = target.dtype, target.device
+        p = points.to(device=device, dtype=dtype)
+        V = p.shape[0]
+        if weights is None:
+            w = torch.ones(V, device=device, dtype=dtype)
+        else:
+            check_shape("weights", weights, (V,))
+            check_finite("weights", weights)
+            w = weights.to(device=device, dtype=dtype)
+            if V and bool((w < 0).any()):
+                raise ShapeError(f"weights: expected non-negative values, got minimum {float(w.min())}")
+        if values is not None:
+            check_shape("values", values, (V,))
+            check_finite("values", values)
+            values = values.to(device=device, dtype=dtype)
+            if V and bool((values < 0).any() or (values > 1).any()):
+                raise ShapeError(f"values: expected values in [0, 1], got range "
+                                 f"[{float(values.min())}, {float(values.max())}]")
+        self.values = values
+        self.target = target
+        self.count = V
+        total = w.sum()
+        self.weight_total = total
+        self.centroid = p.mean(0) if V else torch.zeros(3, device=device, dtype=dtype)
+        d = ((p - self.centroid) / target.voxel_size).T.contiguous()  # (3, V) voxel units
+        self.homogeneous = torch.cat([d, torch.ones(1, V, device=device, dtype=dtype)])  # (4, V)
+        # normalised weights turn the gathered values into the score with one matvec
+        self.unit_weights = w / total.clamp_min(torch.finfo(dtype).tiny)
+        self.positive = bool(total > 0)
+
+    def affine(self, R: torch.Tensor, t: torch.Tensor, offset: float) -> torch.Tensor:
+        """Candidates R (K, 3, 3), t (K, 3) as affines (K, 3, 4) to voxel index + ``offset``."""
+        tg = self.target
+        b = (R @ self.centroid + t - tg.origin) / tg.voxel_size + offset  # (K, 3)
+        return torch.cat([R, b.unsqueeze(-1)], -1)
+
+    def score(self, R, t, mode="nearest", *, chunk_bytes=DEFAULT_CHUNK_BYTES, backend="eager",
+              block_evaluations=DEFAULT_BLOCK_EVALUATIONS) -> torch.Tensor:
+        """Scores (K,) of candidate motions R (K, 3, 3), t (K, 3); see ``score_rigid_motions``."""
+        if mode not in MODES:
+            raise ConfigError(f"mode: expected one of {MODES}, got {mode!r}")
+        if backend not in BACKENDS:
+            raise ConfigError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+        if int(chunk_bytes) < 1 or int(block_evaluations) < 1:
+            raise ConfigError(f"chunk_bytes and block_evaluations: expected >= 1, got {chunk_bytes}, {block_evaluations}")
+        check_finite("R", R)
+        check_finite("t", t)
+        tg = self.target
+        R = R.to(device=tg.device, dtype=tg.dtype)
+        t = t.to(device=tg.device, dtype=tg.dtype)
+        K = R.shape[0]
+        if K == 0 or self.count == 0 or not self.positive:
+            # kept on the autograd graph so that a caller's backward() still runs
+            return torch.zeros(K, device=tg.device, dtype=tg.dtype) + 0 * (R.sum() + t.sum())
+        if mode == "trilinear":
+            return self._trilinear(R, t, int(chunk_bytes))
+        # +1 for the padding, +1/2 so that truncation after clamping >= 0 is round-half-up
+        A = self.affine(R.detach(), t.detach(), 1.5)
+        if backend == "compiled" and _compiled_available():
+            out = _nearest_compiled(self, A)
+            if out is not None:
+                return out
+        return self._nearest_eager(A, int(chunk_bytes), int(block_evaluations))
+
+    def _nearest_eager(self, A: torch.Tensor, chunk_bytes: int, block_evaluations: int) -> torch.Tensor:
+        tg = self.target
+        V = self.count
+        X, Y, Z = tg.shape
+        elem = torch.finfo(tg.dtype).bits // 8
+        per_candidate = V * (4 * elem + 8)  # (3, V) coordinates, (V,) index, gathered (V,)
+        c = max(1, min(block_evaluations // max(V, 1), chunk_bytes // per_candidate))
+        hi = torch.tensor([X + 1, Y + 1, Z + 1], device=tg.device, dtype=tg.dtype).view(3, 1)
+        lo = torch.zeros_like(hi)
+        strides = torch.tensor([tg.strides], device=tg.device, dtype=tg.dtype)  # (1, 3)
+        out = []
+        for a in A.split(c):
+            q = torch.matmul(a, self.homogeneous)  # (c, 3, V) padded index + 1/2
+            q.clamp_(lo, hi).floor_()
+            flat = torch.matmul(strides, q).squeeze(-2).long()  # (c, V)
+            out.append(self._reduce(tg.table[flat]))
+        return torch.cat(out)
+
+    def _reduce(self, sampled: torch.Tensor) -> torch.Tensor:
+        """Sampled occupancies (c, V) to scores (c,): the overlap, or the agreement with ``values``."""
+        if self.values is None:
+            return sampled @ self.unit_weights
+        return 1 - (sampled - self.values).square() @ self.unit_weights
+
+    def _trilinear(self, R: torch.Tensor, t: torch.Tensor, chunk_bytes: int) -> torch.Tensor:
+        tg = self.target
+        size = torch.tensor(tg.shape, device=tg.device, dtype=tg.dtype) + 2
+        scale = (2 / (size - 1)).view(1, 3, 1)
+        A = self.affine(R, t, 1.0) * scale  # normalised (align_corners=True) coordinates + 1
+        volume = tg.padded[None, None]  # (1, 1, X+2, Y+2, Z+2): X, Y, Z are D, H, W
+        c = max(1, chunk_bytes // (self.count * _TRILINEAR_BYTES))
+        out = []
+        for a in A.split(c):
+            q = torch.matmul(a, self.homogeneous) - 1  # (c, 3, V) normalised x, y, z
+            grid = q.flip(-2).transpose(-1, -2).reshape(1, 1, 1, -1, 3)  # (z, y, x) order
+            s = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+            out.append(self._reduce(s.reshape(-1, self.count)))
+        return torch.cat(out)
+
+
+def _nearest_kernel(A, D, w, v, table, hi, strides):
+    # A (c, 12) affine rows, D (3, V) centred voxel-unit points, w (V,) unit weights, v (V,)
+    # values or None, hi (3,) clamp bounds, strides (3,) int32: one fused loop under torch.compile
+    dx, dy, dz = D[0], D[1], D[2]
+    a = A.unsqueeze(-1)
+    x = (a[:, 0] * dx + a[:, 1] * dy + a[:, 2] * dz + a[:, 3]).clamp_min(0)
+    y = (a[:, 4] * dx + a[:, 5] * dy + a[:, 6] * dz + a[:, 7]).clamp_min(0)
+    z = (a[:, 8] * dx + a[:, 9] * dy + a[:, 10] * dz + a[:, 11]).clamp_min(0)
+    i = torch.minimum(x, hi[0]).to(torch.int32)
+    j = torch.minimum(y, hi[1]).to(torch.int32)
+    k = torch.minimum(z, hi[2]).to(torch.int32)
+    flat = i * strides[0] + j * strides[1] + k
+    if v is None:
+        return (table[flat] * w).sum(-1)
+    return 1 - ((table[flat] - v).square() * w).sum(-1)
+
+
+_compiled = {"fn": None, "failed": False}
+
+
+def _compiled_available() -> bool:
+    return not _compiled["failed"] and hasattr(torch, "compile")
+
+
+def _nearest_compiled(region: ScoredRegion, A: torch.Tensor) -> torch.Tensor | None:
+    """The fused kernel over fixed-size candidate chunks; None (and eager from then on) if compiling fails."""
+    tg = region.target
+    V = region.count
+    Vp = -(-max(V, 2) // _PAD_POINTS) * _PAD_POINTS
+    D = torch.zeros(3, Vp, device=tg.device, dtype=tg.dtype)
+    D[:, :V] = region.homogeneous[:3]
+    w = torch.zeros(Vp, device=tg.device, dtype=tg.dtype)
+    w[:V] = region.unit_weights  # padded points weigh nothing
+    v = None
+    if region.values is not None:
+        v = torch.zeros(Vp, device=tg.device, dtype=tg.dtype)
+        v[:V] = region.values
+    X, Y, Z = tg.shape
+    hi = torch.tensor([X + 1, Y + 1, Z + 1], device=tg.device, dtype=tg.dtype)
+    strides = torch.tensor(tg.strides, device=tg.device, dtype=torch.int32)
+    K = A.shape[0]
+    c = _COMPILED_CANDIDATES
+    Kp = -(-K // c) * c
+    Ap = torch.cat([A.reshape(K, 12), A[:1].reshape(1, 12).expand(Kp - K, 12)])
+    if _compiled["fn"] is None:
+        _compiled["fn"] = torch.compile(_nearest_kernel, dynamic=True)
+    try:
+        # a fresh tensor per chunk: torch.compile specialises on storage offsets
+        out = [_compiled["fn"](Ap[s:s + c].clone(), D, w, v, tg.table, hi, strides) for s in range(0, Kp, c)]
+    except Exception as error:  # noqa: BLE001 - any compiler failure falls back to eager
+        _compiled["failed"] = True
+        warnings.warn(f"score_rigid_motions: torch.compile failed ({error!r}); using the eager backend", stacklevel=3)
+        return None
+    return torch.cat(out)[:K]

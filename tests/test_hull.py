@@ -9,11 +9,19 @@ from torchseg.cameras import Cameras, look_at
 from torchseg.errors import ConfigError, SceneError, ShapeError
 from torchseg.grid import VoxelGrid
 from torchseg.hull import (
-    OUTSIDE_IMAGE, HullConfig, _carve_coarse_to_fine, _Rig, carve, carve_dense, scene_grid, visual_hulls,
+    OUTSIDE_IMAGE,
+    HullConfig,
+    _carve_coarse_to_fine,
+    _Rig,
+    carve,
+    carve_dense,
+    scene_grid,
+    visual_hulls,
     working_bounds,
 )
 
 DIST = (-0.25, 0.08, 0.002, -0.003, 0.01)
+RULE_ID = "k{max_disagreeing_views}-{outside_image}-m{min_views}"
 RULES = [dict(max_disagreeing_views=k, outside_image=o, min_views=m)
          for k in (0, 1) for o in OUTSIDE_IMAGE for m in (1, 2, 3)]
 
@@ -29,11 +37,11 @@ def ring_cameras(C=4, size=(64, 48), focal=60.0, dist=None, dtype=torch.float32,
                    t.to(dtype), d.clone().to(dtype), ((W, H),) * C)
 
 
-def blob_silhouettes(cameras, centre=(0.02, -0.01, 0.03), radii=(0.16, 0.1, 0.22), speckle=0.0, seed=0):
+def blob_silhouettes(cameras, centre=(0.02, -0.01, 0.03), radii=(0.16, 0.1, 0.22), speckle=0.0, seed=0, points=20000):
     """Silhouettes (C, H, W) of points dense inside an ellipsoid, optionally with random flipped pixels."""
     g = torch.Generator().manual_seed(seed)
-    p = torch.randn(60000, 3, generator=g, dtype=torch.float64)
-    p = p / p.norm(dim=-1, keepdim=True) * torch.rand(60000, 1, generator=g, dtype=torch.float64) ** (1 / 3)
+    p = torch.randn(points, 3, generator=g, dtype=torch.float64)
+    p = p / p.norm(dim=-1, keepdim=True) * torch.rand(points, 1, generator=g, dtype=torch.float64) ** (1 / 3)
     p = p * torch.tensor(radii, dtype=torch.float64) + torch.tensor(centre, dtype=torch.float64)
     uv, z = cameras.to(dtype=torch.float64).project(p)
     H, W = cameras.image_size
@@ -130,7 +138,7 @@ def reference_scene():
     return cams, grid, sil, votes
 
 
-@pytest.mark.parametrize("rule", RULES, ids=lambda r: "k{max_disagreeing_views}-{outside_image}-m{min_views}".format(**r))
+@pytest.mark.parametrize("rule", RULES, ids=lambda r: RULE_ID.format(**r))
 def test_matches_per_voxel_reference(rule, reference_scene):
     cams, grid, sil, votes = reference_scene
     config = HullConfig(**rule)
@@ -162,16 +170,23 @@ def replace_factor(config, factor):
 # coarse to fine == dense --------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("shape,factor,budget", [((20, 16, 18), 4, 2**16), ((17, 13, 11), 4, 2**28),
-                                                 ((9, 23, 5), 3, 2**20), ((11, 11, 11), 5, 2**28), ((3, 2, 7), 4, 2**28)])
+@pytest.fixture(scope="module")
+def ring_scene():
+    """Five distorted ring cameras, three frames: clean, lightly and heavily speckled silhouettes."""
+    cams = ring_cameras(C=5, dist=DIST)
+    return cams, torch.stack([blob_silhouettes(cams, seed=s, speckle=p) for s, p in ((0, 0), (1, 0.01), (2, 0.2))])
+
+
+@pytest.mark.parametrize("shape,factor,budget", [
+    ((20, 16, 18), 4, 2**16), ((17, 13, 11), 4, 2**28), ((9, 23, 5), 3, 2**20), ((11, 11, 11), 5, 2**28),
+    ((3, 2, 7), 4, 2**28),
+])
 @pytest.mark.parametrize("rule", [RULES[1], RULES[5], RULES[10]],
-                         ids=lambda r: "k{max_disagreeing_views}-{outside_image}-m{min_views}".format(**r))
-def test_coarse_to_fine_equals_dense(shape, factor, budget, rule, device):
-    cams = ring_cameras(C=5, dist=DIST).to(device)
+                         ids=lambda r: RULE_ID.format(**r))
+def test_coarse_to_fine_equals_dense(shape, factor, budget, rule, device, ring_scene):
+    cams, sil = (x.to(device) for x in ring_scene)
     size = 0.6 / max(shape)
     grid = VoxelGrid((-0.3, -0.25, -0.28), size, shape)
-    sil = torch.stack([blob_silhouettes(cams.to("cpu"), seed=s, speckle=p) for s, p in ((0, 0), (1, 0.01), (2, 0.2))])
-    sil = sil.to(device)
     config = HullConfig(coarse_factor=factor, chunk_bytes=budget, **rule)  # 2**16: many chunks, slabs, frame batches
     dense = carve_dense(cams, sil, grid, config)
     fine, refined = _carve_coarse_to_fine(cams, sil, grid, config)
@@ -191,7 +206,7 @@ def test_coarse_to_fine_equals_dense_near_and_behind_cameras():
 
 def test_refinement_grows_with_the_surface():
     cams = ring_cameras(C=6, size=(320, 240), focal=300.0)
-    sil = blob_silhouettes(cams, radii=(0.2, 0.2, 0.2), centre=(0, 0, 0))
+    sil = blob_silhouettes(cams, radii=(0.2, 0.2, 0.2), centre=(0, 0, 0), points=100000)
     counts = []
     for n in (24, 48):
         grid = VoxelGrid((-0.3, -0.3, -0.3), 0.6 / (n - 1), (n, n, n))
@@ -305,13 +320,17 @@ def test_working_bounds_degenerate():
     cams = ring_cameras(C=4)
     H, W = cams.image_size
     with pytest.warns(UserWarning, match="no camera sees the object"):
-        lo, hi = working_bounds(cams, torch.zeros(4, H, W, dtype=torch.bool), margin=0.0)
+        lo, hi = working_bounds(cams, torch.zeros(4, H, W, dtype=torch.bool), margin=0.0, cells=24)
     assert lo[0] <= -1.5 and hi[0] >= 1.5  # the search box spans the ring of cameras
     parallel = Cameras(cams.names, cams.K, cams.R[:1].expand(4, 3, 3), cams.t, cams.dist, cams.resolution)
     with pytest.raises(SceneError, match="parallel"):
         working_bounds(parallel, torch.zeros(4, H, W, dtype=torch.bool))
     with pytest.raises(ConfigError, match="cells"):
         working_bounds(cams, torch.zeros(4, H, W, dtype=torch.bool), cells=0)
+    with pytest.raises(ConfigError, match="min_view_fraction"):
+        working_bounds(cams, torch.zeros(4, H, W, dtype=torch.bool), min_view_fraction=1.5)
+    with pytest.warns(UserWarning, match="reaches the edge of the search box"):  # all object: the view cones
+        working_bounds(cams, torch.ones(4, H, W, dtype=torch.bool), cells=24)
 
 
 # synthetic presets ---------------------------------------------------------------------------
@@ -344,14 +363,27 @@ def test_hull_contains_the_object(preset):
     assert 0.8 < ratio < 2.0
 
 
-def test_scene_grid_with_and_without_bounds(preset):
+def test_working_bounds_on_presets(preset):
+    """Found without the scene's bounds, the box holds every segment mesh and is not much larger."""
+    lo, hi = working_bounds(preset.scene.cameras, preset.scene.silhouettes, margin=0.0)
+    truth = np.concatenate([np.asarray(m.bounds) for m in preset.truth.meshes])  # reference frame only
+    assert np.all(np.array(lo) <= truth.min(0)) and np.all(np.array(hi) >= truth.max(0))
+    given = np.asarray(preset.scene.bounds)  # the preset's working volume, which holds every frame
+    assert np.all(np.array(hi) - np.array(lo) < 2.0 * (given[1] - given[0]))
+
+
+def test_scene_grid():
     from dataclasses import replace
 
-    scene = preset.scene
-    grid = scene_grid(scene, HullConfig(voxel_size=preset.voxel_size))
-    assert grid == preset.grid()
+    syn = synthetic.make_scene("chain", size="small", frames=2)
+    config = HullConfig(voxel_size=syn.voxel_size)
+    assert scene_grid(syn.scene, config) == syn.grid()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        found = scene_grid(replace(scene, bounds=None), HullConfig(voxel_size=0.05))
-    truth = np.concatenate([np.asarray(m.bounds) for m in preset.truth.meshes])
-    assert np.all(np.array(found.origin) <= truth.min(0)) and np.all(np.array(found.upper) >= truth.max(0) - 0.05)
+        found = scene_grid(replace(syn.scene, bounds=None), config)
+    lo, hi = working_bounds(syn.scene.cameras, syn.scene.silhouettes, config=config)
+    assert found == VoxelGrid.from_bounds(lo, hi, syn.voxel_size)
+    with pytest.raises(ShapeError, match="Scene"):
+        scene_grid(syn.scene.cameras)
+    with pytest.raises(ShapeError, match="Scene"):
+        visual_hulls(syn.scene.silhouettes, syn.grid())

@@ -60,15 +60,20 @@ def line_distance(point, centre, axis):
     return float(np.linalg.norm(d - (d @ a) * a))
 
 
-@pytest.fixture(scope="module")
-def presets():
-    out = {}
-    for name in ("arm", "arm_hand", "chain", "humanoid"):
+class Presets(dict):
+    """Preset scenes (size "small"), made on first use: scene, grid, true labels, segment centroids (S, 3)."""
+
+    def __missing__(self, name):
         syn = make_scene(name, "small")
         grid = syn.grid()
         centres = torch.stack([torch.tensor(m.centroid) for m in syn.truth.meshes])
-        out[name] = (syn, grid, syn.truth.labels(grid), centres)
-    return out
+        self[name] = (syn, grid, syn.truth.labels(grid), centres)
+        return self[name]
+
+
+@pytest.fixture(scope="module")
+def presets():
+    return Presets()
 
 
 def boxes(device="cpu"):
@@ -234,7 +239,8 @@ def test_fit_joints_types_from_the_amount_of_motion():
         about(rot((0, 0, 1.0), math.radians(3) * s), c),  # turns 3 degrees: cannot be located
         about(rot((0, 0, 1.0), math.radians(1) * s), c),  # 1 degree about the anchor: rigid
         RigidMotion(torch.eye(3, dtype=torch.float64).expand(F, 3, 3), 0.05 * s[:, None] * torch.ones(3)),  # slides
-        about(rot((0, 0, 1.0), math.radians(40) * s) @ rot((1.0, 0, 0), math.radians(10) * torch.sin(3 * s)), c),  # off axis
+        # 40 degrees about z, tilted back and forth about x: no common axis
+        about(rot((0, 0, 1.0), math.radians(40) * s) @ rot((1.0, 0, 0), math.radians(10) * torch.sin(3 * s)), c),
     ])
     fit = fit_joints(still, b, c.expand(4, 3), voxel_size=0.01)
     assert [JOINT_TYPES[k] for k in fit.kind.tolist()] == ["undetermined", "rigid", "undetermined", "ball"]
@@ -392,6 +398,10 @@ def test_bad_inputs():
         fit_joints(motions[:2], motions[1:], torch.zeros(3, 3))
     with pytest.raises(ShapeError, match="batch shape"):
         fit_joints(motions[:2], motions[1:, :4], torch.zeros(2, 3))
+    with pytest.raises(ShapeError, match="anchor: expected finite"):
+        fit_joints(motions[:2], motions[1:], torch.full((2, 3), float("nan")))
+    with pytest.raises(ShapeError, match="at least one frame"):
+        fit_joints(motions[:2, :0], motions[1:, :0], torch.zeros(2, 3))
 
 
 @pytest.mark.parametrize("field, value", [

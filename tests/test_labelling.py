@@ -232,3 +232,37 @@ def test_component_sizes(device):
         component_sizes(labels, -1)
     with pytest.raises(ShapeError, match="integer"):
         component_sizes(labels.float(), n)
+
+
+@pytest.fixture(scope="module")
+def humanoid():
+    from torchseg.grid import VoxelGrid
+    from torchseg.synthetic import make_scene
+
+    syn = make_scene("humanoid", size="small", seed=0, frames=2)  # reference frame 0
+    bounds = np.concatenate([mesh.bounds for mesh in syn.truth.meshes])
+    margin = 2 * syn.voxel_size
+    grid = VoxelGrid.from_bounds(bounds.min(0) - margin, bounds.max(0) + margin, syn.voxel_size)
+    return syn, grid, syn.truth.labels(grid)
+
+
+def test_humanoid_body_and_parts(humanoid, device):
+    syn, grid, truth = humanoid
+    names = syn.truth.segment_names
+    body = (truth > 0).to(device)
+    assert assert_matches_scipy(body, 26) >= 1
+    # Without the torso the head, the arms and the legs fall apart.
+    parts = body & (truth != names.index("torso") + 1).to(device)
+    assert assert_matches_scipy(parts, 6) >= 3
+    labels, n = connected_components(parts, 26)
+    head = names.index("head")
+    points = syn.truth.points3d[0][syn.truth.point_segment == head]  # (P, 3) on the head's surface
+    seeds = grid.world_to_index(points).round().long().clamp_min(0).to(device)
+    seeds = torch.minimum(seeds, torch.tensor(truth.shape, device=device) - 1)
+    touched = components_touching(labels, seeds)
+    ref = labels.cpu().numpy()
+    seed_labels = ref[tuple(seeds.cpu().numpy().T)]
+    np.testing.assert_array_equal(touched.cpu().numpy(), np.isin(ref, seed_labels[seed_labels > 0]))
+    head_voxels = (truth == head + 1).to(device)
+    assert bool(touched[head_voxels].all())
+    assert not bool(touched[(truth == names.index("left_shin") + 1).to(device)].any())

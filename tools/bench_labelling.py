@@ -3,16 +3,17 @@
 Volumes: a body-like hull (torso, head, limbs as capsules, a hole through the torso and a few
 floating specks, as a visual hull has) and a worst-case serpentine (a one-voxel tube whose path
 covers a quarter of the grid, laid across the run axis), at 128^3 and 256^3, 6- and
-26-connectivity. Prints best-of-``--repeats`` wall times and ratios against scipy (= 1.0),
+26-connectivity. Prints best-of-``--repeats`` times (the methods take turns) and ratios against scipy (= 1.0),
 measured in this run, after checking that all three give the same labels.
 
-    python tools/bench_labelling.py [--sizes 128 256] [--repeats 5] [--threads 1]
+    python tools/bench_labelling.py [--sizes 128 256] [--repeats 5] [--threads 1] [--clock wall|cpu]
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from functools import partial
 
 import cc3d
 import numpy as np
@@ -82,13 +83,15 @@ def serpentine(n: int) -> torch.Tensor:
     return mask
 
 
-def _best(repeats: int, fn, *args, **kwargs) -> float:
-    best = float("inf")
+def _best_of(repeats: int, clock, calls: dict) -> dict[str, float]:
+    """Best time (ms) of each call; the calls take turns, so that load from elsewhere hits all alike."""
+    best = dict.fromkeys(calls, float("inf"))
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn(*args, **kwargs)
-        best = min(best, time.perf_counter() - t0)
-    return best * 1e3
+        for name, call in calls.items():
+            t0 = clock()
+            call()
+            best[name] = min(best[name], (clock() - t0) * 1e3)
+    return best
 
 
 def main() -> None:
@@ -97,12 +100,18 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument(
         "--threads", type=int, default=1,
-        help="torch intra-op threads; 1 (default) matches single-threaded scipy and cc3d, 0 keeps torch's own",
+        help="torch intra-op threads; 1 (default) matches single-threaded scipy and cc3d; 0: torch's own",
+    )
+    parser.add_argument(
+        "--clock", choices=("wall", "cpu"), default="wall",
+        help="wall time, or this process's CPU time (steadier on a shared machine; fair only with 1 thread)",
     )
     args = parser.parse_args()
+    clock = time.perf_counter if args.clock == "wall" else time.process_time
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; best of {args.repeats}; ms")
+    threads = torch.get_num_threads()
+    print(f"torch {torch.__version__}, {threads} threads; best of {args.repeats}, {args.clock} time in ms")
     header = f"{'volume':<12}{'n':>5}{'conn':>5}{'fg %':>7}{'comps':>7}{'scipy':>9}{'torch':>9}{'cc3d':>9}"
     header += f"{'torch/scipy':>13}{'cc3d/scipy':>12}"
     print(header)
@@ -119,9 +128,12 @@ def main() -> None:
                     raise SystemExit(f"torch disagrees with scipy on {name} {n}^3, connectivity {conn}")
                 if not np.array_equal(ours_cc3d, ref):
                     raise SystemExit(f"cc3d disagrees with scipy on {name} {n}^3, connectivity {conn}")
-                t_scipy = _best(args.repeats, ndi.label, array, structure)
-                t_torch = _best(args.repeats, connected_components, mask, conn)
-                t_cc3d = _best(args.repeats, cc3d.connected_components, array, connectivity=conn)
+                t = _best_of(args.repeats, clock, {
+                    "scipy": partial(ndi.label, array, structure),
+                    "torch": partial(connected_components, mask, conn),
+                    "cc3d": partial(cc3d.connected_components, array, connectivity=conn),
+                })
+                t_scipy, t_torch, t_cc3d = t["scipy"], t["torch"], t["cc3d"]
                 print(
                     f"{name:<12}{n:>5}{conn:>5}{100 * array.mean():>7.2f}{count:>7}"
                     f"{t_scipy:>9.1f}{t_torch:>9.1f}{t_cc3d:>9.1f}"

@@ -22,12 +22,18 @@ segments, cannot chain them together; and because the tightest pairs merge first
 ambiguous point joins the points it moves with most closely. Ties go to the lowest
 point index, so the result is deterministic.
 
-Only splits. Each folded frame can only split clusters: a cluster in which some pair
-stopped being rigid is re-partitioned by complete linkage restricted to its points.
-Points without any comparison yet have label -1; when they get one they join the
-cluster they fit best (complete linkage with the existing clusters held fixed, never
-merged with each other) or form new clusters among themselves. A clustered point
-therefore only ever loses cluster-mates.
+Sequence. Frames are folded one at a time and evidence only accumulates: a pair found
+non-rigid stays non-rigid, so two points once separated by evidence never share a
+cluster again, and no two clusters ever merge back (any two clusters hold a non-rigid
+pair: complete linkage stops only there). The partition is recomputed from all the
+evidence whenever a frame brings a decision (a pair newly non-rigid, or points compared
+for the first time) and kept unchanged otherwise, so it stops changing once the motion
+has separated the segments. While evidence is partial a point rigid with two groups may
+move between them; ``refine_only=True`` instead only ever splits the clusters it has
+(each frame re-partitions just the clusters that hold a non-rigid pair; new points
+join with the existing clusters held fixed): a strict refinement sequence, but it
+commits such ambiguous points early and, under pixel noise, keeps those mistakes.
+Points never compared with another have label -1.
 """
 
 from __future__ import annotations
@@ -50,6 +56,8 @@ class ClusteringConfig:
     """a pair stays rigid while its distance change is within this many standard deviations"""
     floor_m: float = 0.004
     """smallest pair threshold (m): covers what the noise model misses (calibration, rounding)"""
+    refine_only: bool = False
+    """True: each frame only splits existing clusters (strict refinement, fragile under noise)"""
     chunk_bytes: int = 256 * 2**20
     """memory budget (bytes) of the (frames, N, N) pair intermediates of one chunk of frames"""
 
@@ -67,9 +75,12 @@ class PointClusters:
     """Rigidity clusters of N points after folding k frames (``frames[0]`` is the reference).
 
     - ``labels`` (N,) long: cluster index, -1 for a point not yet compared with another.
+    - ``ambiguous`` (N,) bool: points also rigid with every compared member of another
+      cluster (near a joint, or seen too little): the evidence does not decide, the label
+      is the closer fit.
     - ``clusters`` (S,) tuples of point indices, ascending; clusters ordered by first index.
     - ``parents`` (S,): index of the cluster (in the input of the update that made this
-      result) its points came from, -1 for a cluster of newly entered points.
+      result) most of its points came from, -1 for a cluster of newly compared points.
     - Evidence per cluster and folded frame: ``max_deviation`` (S, k) m, the largest
       ``|d(t) - d(anchor)|`` over member pairs present in frame t (NaN: no such pair);
       ``max_ratio`` (S, k), the same pairs' largest deviation / threshold (<= 1);
@@ -80,6 +91,7 @@ class PointClusters:
     """
 
     labels: torch.Tensor
+    ambiguous: torch.Tensor
     clusters: tuple[tuple[int, ...], ...]
     parents: tuple[int, ...]
     frames: tuple[int, ...]
@@ -107,7 +119,7 @@ class PointClusters:
 
     def to(self, device) -> PointClusters:
         moved = {k: getattr(self, k).to(device) for k in (
-            "labels", "max_deviation", "max_ratio", "members_present", "anchor", "anchor_var", "ratio")}
+            "labels", "ambiguous", "max_deviation", "max_ratio", "members_present", "anchor", "anchor_var", "ratio")}
         return replace(self, **moved)
 
 
@@ -132,7 +144,8 @@ def cluster_points(
     dev, dt = tracks.device, tracks.points.dtype
     nan = torch.full((N, N), float("nan"), device=dev, dtype=dt)
     empty = PointClusters(
-        labels=torch.full((N,), -1, dtype=torch.long, device=dev), clusters=(), parents=(), frames=(),
+        labels=torch.full((N,), -1, dtype=torch.long, device=dev),
+        ambiguous=torch.zeros(N, dtype=torch.bool, device=dev), clusters=(), parents=(), frames=(),
         max_deviation=torch.zeros(0, 0, device=dev, dtype=dt), max_ratio=torch.zeros(0, 0, device=dev, dtype=dt),
         members_present=torch.zeros(0, 0, dtype=torch.long, device=dev),
         anchor=nan, anchor_var=nan.clone(), ratio=nan.clone(), point_ids=tracks.point_ids,
@@ -148,8 +161,8 @@ def update_clusters(
 ) -> PointClusters:
     """Fold more frames (an int or a sequence, in order) of the same tracks into clusters.
 
-    ``tracks`` must be the tracks the clusters were built from (possibly with more frames).
-    Clusters only split; see the module docstring.
+    ``tracks`` must be the tracks the clusters were built from (possibly with more frames)
+    and ``config`` the same; see the module docstring for what may change between calls.
     """
     config = config or ClusteringConfig()
     if not isinstance(clusters, PointClusters):
@@ -176,14 +189,16 @@ def update_clusters(
         chunk = frames[s : s + per_frame]
         anchor, anchor_var, ratios = _fold(tracks, chunk, anchor, anchor_var, ratio, config)
         for t in range(len(chunk)):  # the partition follows the evidence frame by frame
-            ratio = ratios[t]
-            labels = _split(labels, ratio)
-            labels = _enter(labels, ratio)
+            before, ratio = ratio, ratios[t]
+            if config.refine_only:
+                labels = _enter(_split(labels, ratio), ratio)
+            elif _decides(before, ratio):
+                labels = _regroup(ratio)
         del ratios
 
     groups, labels = _canonical(labels)
     prev = clusters.labels.to(dev)
-    parents = tuple(int(prev[list(g)].max()) for g in groups)  # all old members share one old cluster
+    parents = tuple(_majority(prev[list(g)]) for g in groups)
     all_frames = (*clusters.frames, *frames)
     old = {g: i for i, g in enumerate(clusters.clusters)}
     S, k = len(groups), len(all_frames)
@@ -207,7 +222,8 @@ def update_clusters(
             c = torch.tensor(list(cols), device=dev)[None, :]
             max_dev[r, c], max_ratio[r, c], present[r, c] = ev
     return PointClusters(
-        labels=labels, clusters=groups, parents=parents, frames=all_frames, max_deviation=max_dev,
+        labels=labels, ambiguous=_ambiguous(ratio, labels) & (labels >= 0), clusters=groups, parents=parents,
+        frames=all_frames, max_deviation=max_dev,
         max_ratio=max_ratio, members_present=present, anchor=anchor, anchor_var=anchor_var, ratio=ratio,
         point_ids=tracks.point_ids,
     )
@@ -254,24 +270,31 @@ def _fold(tracks: Tracks, frames: list[int], anchor, anchor_var, ratio, config: 
     return anchor, anchor_var, torch.where(torch.isinf(q), float("nan"), q)
 
 
-def _linkage(ratio: torch.Tensor, node: torch.Tensor, fixed: torch.Tensor) -> torch.Tensor:
+def _linkage(ratio: torch.Tensor, node: torch.Tensor | None = None, fixed: torch.Tensor | None = None):
     """Complete linkage of items (M,) starting from groups ``node`` (M,) in 0..G-1, cut at ratio 1.
 
     ``ratio`` (M, M), NaN where unknown; ``fixed`` (G,) bool marks groups that may not
-    merge with one another. Returns the final group of every item (M,), in 0..G-1.
+    merge with one another. ``node`` None: every item starts alone, none fixed. Returns
+    the final group of every item (M,), in 0..G-1.
     """
-    G = fixed.shape[0]
     known = torch.isfinite(ratio)
     r = torch.where(known, ratio, float("-inf"))
-    rows = node[:, None].expand_as(r)
-    Dn = torch.full((G, r.shape[1]), float("-inf"), device=r.device, dtype=r.dtype)
-    Dn = Dn.scatter_reduce(0, rows, r, "amax")
-    Dn = torch.full((G, G), float("-inf"), device=r.device, dtype=r.dtype).scatter_reduce(
-        1, node[None, :].expand(G, -1), Dn, "amax")  # (G, G) worst ratio between groups
-    Kn = torch.zeros(G, r.shape[1], dtype=torch.uint8, device=r.device).scatter_reduce(
-        0, rows, known.to(torch.uint8), "amax")
-    Kn = torch.zeros(G, G, dtype=torch.uint8, device=r.device).scatter_reduce(
-        1, node[None, :].expand(G, -1), Kn, "amax").bool()
+    M = r.shape[0]
+    if node is None:
+        node = torch.arange(M, device=r.device)
+        fixed = torch.zeros(M, dtype=torch.bool, device=r.device)
+        Dn, Kn = r.clone(), known.clone()
+    else:
+        G = fixed.shape[0]
+        rows = node[:, None].expand_as(r)
+        cols = node[None, :].expand(G, -1)
+        Dn = torch.full((G, M), float("-inf"), device=r.device, dtype=r.dtype).scatter_reduce(0, rows, r, "amax")
+        Dn = torch.full((G, G), float("-inf"), device=r.device, dtype=r.dtype).scatter_reduce(
+            1, cols, Dn, "amax")  # (G, G) worst ratio between groups
+        Kn = torch.zeros(G, M, dtype=torch.uint8, device=r.device).scatter_reduce(
+            0, rows, known.to(torch.uint8), "amax")
+        Kn = torch.zeros(G, G, dtype=torch.uint8, device=r.device).scatter_reduce(1, cols, Kn, "amax").bool()
+    G = fixed.shape[0]
     fixed = fixed.clone()
     active = torch.ones(G, dtype=torch.bool, device=r.device)
     eye = torch.eye(G, dtype=torch.bool, device=r.device)
@@ -303,6 +326,27 @@ def _linkage(ratio: torch.Tensor, node: torch.Tensor, fixed: torch.Tensor) -> to
     return group[node]
 
 
+def _decides(before: torch.Tensor, after: torch.Tensor) -> bool:
+    """Whether ratios (N, N) ``after`` hold a new non-rigid pair or newly compared points."""
+    compared = torch.isfinite(before).any(1) != torch.isfinite(after).any(1)
+    return bool(compared.any() or ((after > 1) != (before > 1)).any())
+
+
+def _regroup(ratio: torch.Tensor) -> torch.Tensor:
+    """Labels (N,) of the complete-linkage partition of all compared points, -1 for the others."""
+    items = torch.isfinite(ratio).any(1).nonzero().squeeze(1)
+    labels = torch.full((ratio.shape[0],), -1, dtype=torch.long, device=ratio.device)
+    if items.numel():
+        labels[items] = _linkage(ratio[items][:, items])
+    return labels
+
+
+def _majority(old: torch.Tensor) -> int:
+    """The most common non-negative label of ``old`` (lowest on ties), -1 if none."""
+    old = old[old >= 0]
+    return int(torch.bincount(old).argmax()) if old.numel() else -1
+
+
 def _split(labels: torch.Tensor, ratio: torch.Tensor) -> torch.Tensor:
     """Re-partition every cluster holding a pair that is no longer rigid (labels (N,))."""
     same = (labels[:, None] == labels[None, :]) & (labels[:, None] >= 0)
@@ -313,11 +357,8 @@ def _split(labels: torch.Tensor, ratio: torch.Tensor) -> torch.Tensor:
     top = int(labels.max()) + 1
     for c in broken.tolist():  # a loop over broken clusters
         members = (labels == c).nonzero().squeeze(1)
-        M = members.numel()
         sub = ratio[members][:, members]
-        part = _linkage(sub, torch.arange(M, device=labels.device),
-                        torch.zeros(M, dtype=torch.bool, device=labels.device))
-        _, part = part.unique(return_inverse=True)
+        _, part = _linkage(sub).unique(return_inverse=True)
         labels[members] = torch.where(part == 0, c, top + part - 1)
         top += int(part.max())
     return labels
@@ -387,3 +428,26 @@ def _evidence(tracks: Tracks, frames: list[int], groups: list[tuple[int, ...]], 
         out.append(torch.where(torch.isinf(g), float("nan"), g).T)
     count = torch.zeros(m, G, dtype=torch.long, device=dev).index_add(1, lab, pres.long())
     return out[0], out[1], count.T
+
+
+def _fits(ratio: torch.Tensor, part: torch.Tensor) -> torch.Tensor:
+    """(M, G) whether each item is rigid with every compared member of group g (and compared with one).
+
+    ``ratio`` (M, M) NaN where unknown; ``part`` (M,) group 0..G-1 of each item, -1 for none.
+    """
+    G = int(part.max()) + 1 if part.numel() else 0
+    M = part.shape[0]
+    if G == 0:
+        return torch.zeros(M, 0, dtype=torch.bool, device=ratio.device)
+    cols = part.clamp_min(0)[None, :].expand(M, -1)
+    known = torch.isfinite(ratio) & (part >= 0)[None, :]
+    worst = torch.full((M, G), float("-inf"), device=ratio.device, dtype=ratio.dtype).scatter_reduce(
+        1, cols, torch.where(known, ratio, float("-inf")), "amax")
+    return (worst > float("-inf")) & (worst <= 1)
+
+
+def _ambiguous(ratio: torch.Tensor, part: torch.Tensor) -> torch.Tensor:
+    """(M,) items rigid with every compared member of some group other than their own."""
+    fits = _fits(ratio, part)
+    own = part[:, None] == torch.arange(fits.shape[1], device=part.device)
+    return (fits & ~own).any(1)

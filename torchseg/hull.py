@@ -35,6 +35,10 @@ _PROJECTION_FLOATS = 30
 #: coordinate scale are treated as of unknown side, so float rounding of the depth of a
 #: voxel centre can never contradict a cell's verdict.
 _DEPTH_TOLERANCE = 1e-5
+#: working_bounds searches again inside the box it found, at most this many times,
+#: until a round keeps more than this fraction of the volume.
+_BOUNDS_ROUNDS = 4
+_BOUNDS_SETTLED = 0.8
 #: Lens curvature margin = this times the summed second differences of the projected
 #: cell corners: the interpolation bound L^2 |g''| / 8 with a safety factor of 2.
 _CURVATURE_SAFETY = 0.25
@@ -95,7 +99,7 @@ def carve_dense(cameras: Cameras, silhouettes: torch.Tensor, grid: VoxelGrid,
         for start in range(0, grid.numel, step):
             stop = min(start + step, grid.numel)
             index = torch.arange(start, stop, device=sil.device)
-            out[:, start:stop] = _voxel_occupancy(rig, flat_sil, grid, _unravel(index, grid.shape), config)
+            out[:, start:stop] = _voxel_occupancy(rig, flat_sil, grid, _unravel(index, grid.shape))
     out = out.reshape(F, *grid.shape)
     return out[0] if single else out
 
@@ -135,7 +139,7 @@ def scene_grid(scene: Scene, config: HullConfig = HullConfig()) -> VoxelGrid:
 
 
 def working_bounds(cameras: Cameras, silhouettes: torch.Tensor, points: torch.Tensor | None = None,
-                   margin: float = 0.05, cells: int = 64, min_view_fraction: float = 0.5,
+                   margin: float = 0.05, cells: int = 32, min_view_fraction: float = 0.5,
                    config: HullConfig = HullConfig()) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     """World box ((x0, y0, z0), (x1, y1, z1)) that holds the object, for scenes without bounds.
 
@@ -145,12 +149,14 @@ def working_bounds(cameras: Cameras, silhouettes: torch.Tensor, points: torch.Te
     (least squares). A search box spans the camera centres and that point widened on
     every axis by the median camera distance to it. The box is cut into ``cells`` voxels
     along its longest side, and a cell is dropped where the coarse cell test of ``carve``
-    proves that no point in it can be in the hull in any frame; so the box of the cells
-    left holds the hull at any voxel size, thin parts included. The test uses the hull's
-    rule with ``min_views`` raised to ``min_view_fraction`` of the cameras: the object is
-    in view of most cameras, while near the rig, where only a few views overlap,
-    "abstain" keeps their cones running off away from the object. Finite 3-D points are
-    added and the box is grown by ``margin`` metres on every side.
+    proves that no point in it can be in the hull in any frame, or where it is not wholly
+    in front of every camera; so the box of the cells left holds the hull at any voxel
+    size, thin parts included, as long as the object is in front of all cameras. The
+    search is repeated inside that box, with smaller cells, until it stops shrinking. The
+    uses the hull's rule with ``min_views`` raised to ``min_view_fraction`` of the
+    cameras: the object is in view of most cameras, while near the rig, where only a few
+    views overlap, "abstain" keeps their cones running off away from the object. Finite
+    3-D points are added and the box is grown by ``margin`` metres on every side.
     """
     if not isinstance(cells, int) or isinstance(cells, bool) or cells < 1:
         raise ConfigError(f"cells: expected an integer >= 1, got {cells!r}")
@@ -173,27 +179,23 @@ def working_bounds(cameras: Cameras, silhouettes: torch.Tensor, points: torch.Te
     reach = (centres - target).norm(dim=-1).median()
     lo = torch.minimum(centres.min(0).values, target - reach)
     hi = torch.maximum(centres.max(0).values, target + reach)
-    size = float((hi - lo).max()) / cells
-    shape = tuple(max(1, math.ceil(float(e) / size)) for e in hi - lo)
-    search = VoxelGrid(tuple(float(v) + size / 2 for v in lo), size, shape)
 
     views = max(config.min_views, math.ceil(min_view_fraction * len(cams)))
-    rig = _Rig(cams, search, replace(config, min_views=views))
-    kept = torch.zeros(search.numel, dtype=torch.bool, device=sil.device)
-    for frames in _frame_batches(sil, config):
-        sat = _summed_area(sil[frames])
-        for cells_x in _slabs(rig, search, 1, frames, config):
-            index, _, empty = _classify_cells(rig, sat, search, 1, cells_x, config)
-            kept[index] |= ~empty.all(0)
-    box_lo, box_hi = [], []
-    if bool(kept.any()):
-        ijk = _unravel(kept.nonzero()[:, 0], search.shape)  # (V, 3)
-        box_lo.append(search.index_to_world(ijk.min(0).values.double() - 0.5))
-        box_hi.append(search.index_to_world(ijk.max(0).values.double() + 0.5))
-        last = torch.tensor(shape, device=ijk.device) - 1
-        if bool((ijk.min(0).values == 0).any()) or bool((ijk.max(0).values == last).any()):
-            warnings.warn("working_bounds: the hull reaches the edge of the search box around the cameras; "
-                          "the object may extend beyond it", stacklevel=2)
+    search_config = replace(config, min_views=views)
+    box = (lo, hi)
+    for _ in range(_BOUNDS_ROUNDS):
+        found = _kept_box(cams, sil, box[0], box[1], cells, search_config)
+        if found is None:  # no cell can hold the hull (in a later round: the earlier cells held none either)
+            box = None
+            break
+        kept = float((found[1] - found[0]).prod() / (box[1] - box[0]).prod())
+        box = (torch.maximum(found[0], box[0]), torch.minimum(found[1], box[1]))
+        if kept > _BOUNDS_SETTLED:
+            break
+    if box is not None and (bool((box[0] <= lo).any()) or bool((box[1] >= hi).any())):
+        warnings.warn("working_bounds: the hull reaches the edge of the search box around the cameras; "
+                      "the object may extend beyond it", stacklevel=2)
+    box_lo, box_hi = ([], []) if box is None else ([box[0]], [box[1]])
     if points is not None:
         p = points.reshape(-1, 3).to(sil.device, torch.float64)
         p = p[torch.isfinite(p).all(-1)]
@@ -207,6 +209,24 @@ def working_bounds(cameras: Cameras, silhouettes: torch.Tensor, points: torch.Te
     out_lo = torch.stack(box_lo).min(0).values - margin
     out_hi = torch.stack(box_hi).max(0).values + margin
     return tuple(float(v) for v in out_lo), tuple(float(v) for v in out_hi)
+
+
+def _kept_box(cams, sil, lo, hi, cells, config):
+    """The box (lo, hi) of the search cells over [lo, hi] (3,) each that may hold the hull; None if none may."""
+    size = float((hi - lo).max()) / cells
+    shape = tuple(max(1, math.ceil(float(e) / size - 1e-9)) for e in hi - lo)
+    search = VoxelGrid(tuple(float(v) + size / 2 for v in lo), size, shape)
+    rig = _Rig(cams, search, config)
+    kept = torch.zeros(search.numel, dtype=torch.bool, device=sil.device)
+    for frames in _frame_batches(sil, config):
+        sat = _summed_area(sil[frames])
+        for cells_x in _slabs(rig, search, 1, frames, config):
+            index, _, empty, ahead = _classify_cells(rig, sat, search, 1, cells_x, config)
+            kept[index] |= ~empty.all(0) & ahead
+    if not bool(kept.any()):
+        return None
+    ijk = _unravel(kept.nonzero()[:, 0], search.shape).double()  # (V, 3)
+    return search.index_to_world(ijk.min(0).values - 0.5), search.index_to_world(ijk.max(0).values + 0.5)
 
 
 # the exact voxel test --------------------------------------------------------------------
@@ -254,8 +274,7 @@ class _Rig:
         return u, v, z
 
 
-def _voxel_occupancy(rig: _Rig, flat_sil: torch.Tensor, grid: VoxelGrid, ijk: torch.Tensor,
-                     config: HullConfig) -> torch.Tensor:
+def _voxel_occupancy(rig: _Rig, flat_sil: torch.Tensor, grid: VoxelGrid, ijk: torch.Tensor) -> torch.Tensor:
     """The exact rule at voxel centres ijk (n, 3) long, for flat silhouettes (F, C*H*W): (F, n) bool."""
     centres = grid.origin_tensor(ijk.device, rig.dtype) + grid.voxel_size * ijk.to(rig.dtype)  # (n, 3)
     u, v, z = rig.project(centres)
@@ -295,7 +314,7 @@ def _carve_coarse_to_fine(cameras, silhouettes, grid, config):
         full = torch.zeros(Fb, n_cells, dtype=torch.bool, device=dev)
         undecided = torch.zeros(n_cells, dtype=torch.bool, device=dev)
         for cells_x in _slabs(rig, grid, f, frames, config):
-            index, occupied, empty = _classify_cells(rig, sat, grid, f, cells_x, config)
+            index, occupied, empty, _ = _classify_cells(rig, sat, grid, f, cells_x, config)
             full[:, index] = occupied
             undecided[index] = ~(occupied | empty).all(0)
         fine = full.reshape(Fb, *cshape)
@@ -311,18 +330,18 @@ def _carve_coarse_to_fine(cameras, silhouettes, grid, config):
             ijk = (todo[start:start + step, None, :] * f + offsets).reshape(-1, 3)  # (m f^3, 3)
             ijk = ijk[(ijk < torch.tensor(grid.shape, device=dev)).all(-1)]
             flat = (ijk[:, 0] * Y + ijk[:, 1]) * Z + ijk[:, 2]
-            flat_out[frames, flat] = _voxel_occupancy(rig, flat_sil, grid, ijk, config)
+            flat_out[frames, flat] = _voxel_occupancy(rig, flat_sil, grid, ijk)
             refined += len(ijk)
     return (out[0] if single else out), refined
 
 
 def _classify_cells(rig: _Rig, sat: torch.Tensor, grid: VoxelGrid, f: int, cells_x: range,
-                    config: HullConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                    config: HullConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Settle the cells of the coarse x-slab ``cells_x`` where the footprint bounds allow.
 
     sat: summed-area tables (Fb, C*(H+1)*(W+1)) int32. Returns the flat coarse indices
-    (n,) of the slab's cells and, per frame, whether each is surely occupied and surely
-    empty (Fb, n) bool.
+    (n,) of the slab's cells; per frame, whether each is surely occupied and surely
+    empty (Fb, n) bool; and whether each lies wholly in front of every camera (n,) bool.
     """
     dev = sat.device
     cX, cY, cZ = (-(-s // f) for s in grid.shape)
@@ -381,7 +400,7 @@ def _classify_cells(rig: _Rig, sat: torch.Tensor, grid: VoxelGrid, f: int, cells
     cj = torch.arange(cY, device=dev)[None, :, None]
     ck = torch.arange(cZ, device=dev)[None, None, :]
     index = ((ci * cY + cj) * cZ + ck).reshape(-1)
-    return index, occupied, empty
+    return index, occupied, empty, front.all(0)
 
 
 def _box_counts(sat: torch.Tensor, rig: _Rig, lo: torch.Tensor, hi: torch.Tensor):
@@ -409,7 +428,7 @@ def _summed_area(sil: torch.Tensor) -> torch.Tensor:
 
 
 def _pool(t: torch.Tensor, op) -> torch.Tensor:
-    """Reduce each 2x2x2 block of neighbouring lattice values in the last three dims: (..., a, b, c) -> (..., a-1, b-1, c-1)."""
+    """Reduce each 2x2x2 block of neighbouring lattice values: (..., a, b, c) -> (..., a-1, b-1, c-1)."""
     for axis in (-3, -2, -1):
         n = t.shape[axis] - 1
         t = op(t.narrow(axis, 0, n), t.narrow(axis, 1, n))

@@ -41,7 +41,7 @@ class KinematicsConfig:
     connectivity: int = 6
     """Voxel neighbourhood that counts as contact between two segments: 6 (faces), 18 (edges) or 26 (corners)."""
     min_rotation_deg: float = 5.0
-    """A pair whose relative rotation never reaches this turns too little to locate a centre: undetermined (or rigid)."""
+    """A pair whose relative rotation never reaches this turns too little to locate a centre: undetermined or rigid."""
     hinge_tolerance_deg: float = 2.5
     """Hinge when no frame's relative rotation tilts the best common axis by more than this; ball otherwise."""
     rigid_rotation_deg: float = 2.0
@@ -150,13 +150,13 @@ class Kinematics:
     def identifiers(self) -> tuple[str, ...]:
         """(S,) names made safe and unique for BVH, URDF and glTF: [A-Za-z0-9_], not starting with a digit."""
         out = []
-        for i, name in zip(self.ids, self.names):
+        for i, name in zip(self.ids, self.names, strict=True):
             ident = re.sub(r"\W", "_", name, flags=re.ASCII) or f"segment_{i}"
             if ident[0].isdigit():
                 ident = f"s{ident}"
             out.append(ident)
         dup = {n for n in out if out.count(n) > 1}
-        return tuple(f"{n}_{i}" if n in dup else n for n, i in zip(out, self.ids))
+        return tuple(f"{n}_{i}" if n in dup else n for n, i in zip(out, self.ids, strict=True))
 
     def to(self, device) -> Kinematics:
         return Kinematics(self.ids, self.names, self.root, self.joints, self.adjacency.to(device),
@@ -214,8 +214,8 @@ def segment_adjacency(resolved: torch.Tensor, grid: VoxelGrid, ids, connectivity
     total = torch.zeros(S * S, 3, dtype=torch.float64, device=device)
     shape = lab.shape
     for off in _half_offsets(connectivity):
-        src = tuple(slice(max(0, -o), n - max(0, o)) for o, n in zip(off, shape))
-        dst = tuple(slice(max(0, o), n - max(0, -o)) for o, n in zip(off, shape))
+        src = tuple(slice(max(0, -o), n - max(0, o)) for o, n in zip(off, shape, strict=True))
+        dst = tuple(slice(max(0, o), n - max(0, -o)) for o, n in zip(off, shape, strict=True))
         u, v = lab[src], lab[dst]
         touch = (u >= 0) & (v >= 0) & (u != v)
         ijk = touch.nonzero()  # (n, 3) in the source slice
@@ -261,8 +261,13 @@ def fit_joints(motion_a: RigidMotion, motion_b: RigidMotion, anchor: torch.Tenso
     if motion_a.batch_shape != motion_b.batch_shape:
         raise ShapeError(f"motion_b: expected batch shape {tuple(motion_a.batch_shape)} like motion_a, "
                          f"got {tuple(motion_b.batch_shape)}")
-    P = motion_a.batch_shape[0]
+    P, F = motion_a.batch_shape
     check_shape("anchor", anchor, (P, 3))
+    if F < 1:
+        raise ShapeError(f"motion_a: expected at least one frame, got batch shape {tuple(motion_a.batch_shape)}")
+    for name, value in (("motion_a.R", motion_a.R), ("motion_a.t", motion_a.t), ("motion_b.R", motion_b.R),
+                        ("motion_b.t", motion_b.t), ("anchor", anchor)):
+        check_finite(name, value)
     if not (voxel_size > 0 and math.isfinite(voxel_size)):
         raise ShapeError(f"voxel_size: expected a positive finite number, got {voxel_size!r}")
     device = anchor.device
@@ -362,8 +367,18 @@ def fit_kinematics(resolved: torch.Tensor, grid: VoxelGrid, motions: RigidMotion
     if pairs_touch:
         a, b = torch.tensor(pairs_touch, device=device).unbind(1)
         anchor[: len(pairs_touch)] = adjacency.centre[a, b]
+    if pairs_apart:
+        # the voxel of a segment nearest any point outside it has a face neighbour outside it
+        padded = torch.nn.functional.pad(lab, (1, 1, 1, 1, 1, 1), value=-1)
+        core = padded[1:-1, 1:-1, 1:-1]
+        surface = torch.zeros_like(inside)
+        for d in range(3):
+            for step in (-1, 1):
+                surface |= padded.roll(step, d)[1:-1, 1:-1, 1:-1] != core
+        surface &= inside
+        shell, shell_owner = surface.nonzero(), lab[surface]
     for n, (a, b) in enumerate(pairs_apart):  # only between groups that touch nothing: a few pairs
-        anchor[len(pairs_touch) + n], gap = _nearest_midpoint(grid, where, owner, a, b, config.chunk_bytes)
+        anchor[len(pairs_touch) + n], gap = _nearest_midpoint(grid, shell, shell_owner, a, b, config.chunk_bytes)
         gap_mm[len(pairs_touch) + n] = gap * 1000
 
     if pairs:
@@ -438,8 +453,9 @@ def _nearest_midpoint(grid: VoxelGrid, where: torch.Tensor, owner: torch.Tensor,
                       chunk_bytes: int) -> tuple[torch.Tensor, float]:
     """Where segments a and b come nearest: (3,) and the gap (m) between their nearest voxels.
 
-    The point is the mean midpoint of every voxel pair within half a voxel of the nearest
-    distance, so that a tie between many equally near pairs does not pick one side.
+    ``where`` (V, 3) and ``owner`` (V,): the segments' surface voxels and their segment index.
+    The point is the mean midpoint of every surface voxel pair within half a voxel of the
+    nearest distance, so that a tie between many equally near pairs does not pick one side.
     """
     pa = grid.index_to_world(where[owner == a].double())
     pb = grid.index_to_world(where[owner == b].double())

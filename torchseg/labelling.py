@@ -4,7 +4,7 @@ The mask is cut into runs (maximal intervals of set voxels along the last, conti
 Runs in neighbouring rows are joined when their intervals overlap, widened by one voxel for
 the offsets whose connectivity includes a step along the run axis. The run graph is then
 solved by min-label hooking with full pointer jumping (Shiloach-Vishkin style), which needs
-O(log runs) rounds whatever the shape, so a long thin serpentine needs no more rounds than a blob.
+O(log runs) rounds whatever the shape: a long serpentine costs its number of runs, not its length.
 The root of every component is its first run in C order, so labels come out numbered by
 first voxel in C order, exactly as ``scipy.ndimage.label`` numbers them. Everything runs on
 the input's device from the same code; scipy is never imported.
@@ -30,6 +30,9 @@ _ROW_OFFSETS: dict[int, tuple[tuple[int, int, int], ...]] = {
 # A 2-D (H, W) mask is labelled as (1, H, W); these 3-D connectivities give the planar ones.
 _PLANAR: dict[int, int] = {4: 6, 8: 26}
 
+# Run boundaries are searched word by word when fewer than one 8-byte word in this many holds one.
+_DENSE_WORDS = 4
+
 # Bytes held per run-graph edge while a batch of edges is built and hooked (a dozen int64s).
 _BYTES_PER_EDGE = 96
 
@@ -39,7 +42,7 @@ class LabellingConfig:
     """Tunables of connected-component labelling."""
 
     chunk_bytes: int = 256 * 2**20
-    """Memory budget (bytes) for one batch of run-adjacency edges; more edges are hooked in batches."""
+    """Memory budget (bytes) per batch of run-graph edges; volume-sized buffers (int8, output) come on top."""
 
     def __post_init__(self):
         if self.chunk_bytes < _BYTES_PER_EDGE:
@@ -90,20 +93,14 @@ def connected_components(
     if row.numel() == 0:
         return torch.zeros(mask.shape, dtype=label_dtype, device=mask.device), 0
     parent = torch.arange(row.numel(), device=mask.device)
-    max_edges = max(1, config.chunk_bytes // _BYTES_PER_EDGE)
-    for lo, hi in _edge_batches(row, start, stop, (X, Y, Z), offsets, max_edges):
-        parent = _hook_and_compress(parent, lo, hi)
+    max_edges = config.chunk_bytes // _BYTES_PER_EDGE
+    for a, b in _edge_batches(row, start, stop, (X, Y, Z), offsets, max_edges):
+        parent = _hook_and_compress(parent, a, b)
 
     is_root = parent == torch.arange(parent.numel(), device=parent.device)
     n = int(is_root.sum())
     run_label = torch.cumsum(is_root, 0, dtype=label_dtype)[parent]  # (M,) roots are first runs, in C order
-
-    # Paint runs back: +label at each run's first voxel, -label just past its last, then a prefix sum.
-    flat = torch.zeros(numel + 1, dtype=label_dtype, device=mask.device)
-    flat.index_add_(0, row * Z + start, run_label)
-    flat.index_add_(0, row * Z + stop, -run_label)
-    flat.cumsum_(0)
-    return flat[:numel].view(mask.shape), n
+    return _paint(row, start, stop, run_label, volume.shape).view(mask.shape), n
 
 
 def components_touching(labels: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
@@ -162,13 +159,52 @@ def component_sizes(labels: torch.Tensor, n: int) -> torch.Tensor:
     return torch.bincount(flat, minlength=n + 1)
 
 
+def _paint(
+    row: torch.Tensor, start: torch.Tensor, stop: torch.Tensor, value: torch.Tensor, shape: tuple[int, int, int]
+) -> torch.Tensor:
+    """The (X, Y, Z) volume holding ``value`` (M,) on each run and 0 elsewhere."""
+    X, Y, Z = shape
+    occupied = torch.zeros(X * Y, dtype=torch.bool, device=row.device)
+    occupied[row] = True
+    used = occupied.nonzero().squeeze(1)  # (R',)
+    # A hull fills few rows: paint only those, unless most are filled anyway.
+    compact = used.numel() * 2 < X * Y
+    slot = (torch.cumsum(occupied, 0) - 1)[row] if compact else row  # (M,) row in the painted block
+    painted = used.numel() if compact else X * Y
+    # +value at each run's first voxel, -value just past its last, then one prefix sum over the
+    # block (a run that ends a row cancels at the start of the next one).
+    flat = torch.zeros(painted * Z + 1, dtype=value.dtype, device=row.device)
+    flat.index_add_(0, slot * Z + start, value)
+    flat.index_add_(0, slot * Z + stop, -value)
+    flat.cumsum_(0)
+    block = flat[:-1].view(painted, Z)
+    if not compact:
+        return block.view(X, Y, Z)
+    volume = torch.zeros(X * Y, Z, dtype=value.dtype, device=row.device)
+    volume[used] = block
+    return volume.view(X, Y, Z)
+
+
 def _runs(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Runs of a (R, Z) bool array: row (M,), start (M,) and stop (M,), sorted in C order."""
     R, Z = rows.shape
-    pad = torch.zeros(R, 1, dtype=torch.int8, device=rows.device)
-    # +1 where a run starts, -1 one past where it ends; nonzero() lists them alternately in C order.
-    edges = torch.diff(rows.view(torch.int8), dim=1, prepend=pad, append=pad)  # (R, Z + 1)
-    where = torch.nonzero(edges.view(-1)).squeeze(1).view(-1, 2)  # (M, 2)
+    v = rows.view(torch.int8)
+    # Row-wise differences with a zero on both sides: +1 where a run starts, -1 one past its end,
+    # alternating in C order. The buffer is padded to whole 8-byte words, for the scan below.
+    width = R * (Z + 1)
+    buffer = torch.empty(-(-width // 8) * 8, dtype=torch.int8, device=rows.device)
+    buffer[width:] = 0
+    edges = buffer[:width].view(R, Z + 1)
+    edges[:, 0] = v[:, 0]
+    torch.sub(v[:, 1:], v[:, :-1], out=edges[:, 1:Z])
+    torch.neg(v[:, Z - 1], out=edges[:, Z])
+    # Hulls are mostly long runs: find the few nonzero words first, then the bytes inside them.
+    words = (buffer.view(torch.int64) != 0).nonzero().squeeze(1)
+    if words.numel() * _DENSE_WORDS < buffer.numel() // 8:
+        inside = buffer.view(-1, 8)[words].nonzero()  # (2M, 2) word, byte
+        where = (words[inside[:, 0]] * 8 + inside[:, 1]).view(-1, 2)  # (M, 2)
+    else:
+        where = buffer[:width].nonzero().view(-1, 2)
     row = torch.div(where[:, 0], Z + 1, rounding_mode="floor")
     start = where[:, 0] - row * (Z + 1)
     stop = where[:, 1] - row * (Z + 1)

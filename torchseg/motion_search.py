@@ -45,6 +45,8 @@ class MotionSearchConfig:
     """Score of the coarse stages and of the returned scores: "nearest" or "trilinear"."""
     fine_mode: str = "trilinear"
     """Score of the stencil (fine) stages and of ``refine_motion``: "nearest" or "trilinear"."""
+    fine_blur_voxels: float = 0.5
+    """Gaussian blur (voxels) of target and reference hull for the fine score; 0: none."""
     backend: str = "eager"
     """Nearest-score kernel: "eager", or "compiled" (torch.compile: ~5x faster, 10-30 s once per process)."""
     chunk_bytes: int = DEFAULT_CHUNK_BYTES
@@ -64,13 +66,15 @@ class MotionSearchConfig:
     axis_coarse_step_deg: float = 2.0
     """2 points: coarse step of the angle about the pair's axis (full circle)."""
     axis_fine_step_deg: float = 0.1
-    """2 points: fine step, searched over one coarse step either side of the coarse best."""
+    """2 points: fine step of the angle, searched around the coarse best."""
+    axis_fine_span_deg: float = 6.0
+    """2 points: the fine search covers this many degrees either side of the coarse best."""
     local_radius_deg: float = 30.0
     """1 and 0 points: rotations up to this far from the initial guess are searched first."""
     local_step_deg: float = 5.0
     """1 and 0 points: grid step of that local rotation search."""
-    fallback_score: float = 0.9
-    """1 point: a local best score below this also searches the uniform SO(3) grid."""
+    fallback_score: float = 0.75
+    """1 point: a local best below this score (or on the rim of the local ball) also searches the SO(3) grid."""
     so3_grid_size: int = 4096
     """1 point: rotations of the uniform SO(3) grid (about 15 degrees apart at 4096)."""
     translation_radius: float = 2.0
@@ -95,13 +99,13 @@ class MotionSearchConfig:
         if self.backend not in BACKENDS:
             raise ConfigError(f"motion.backend: expected one of {list(BACKENDS)}, got {self.backend!r}")
         positive = ("region_radius", "inlier_distance", "degenerate_distance", "axis_coarse_step_deg",
-                    "axis_fine_step_deg", "local_step_deg", "translation_step", "refine_rotation_step_deg",
+                    "axis_fine_step_deg", "axis_fine_span_deg", "local_step_deg", "translation_step", "refine_rotation_step_deg",
                     "refine_translation_step", "final_rotation_step_deg", "final_translation_step")
         for name in positive:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value > 0 and math.isfinite(value)):
                 raise ConfigError(f"motion.{name}: expected a positive number, got {value!r}")
-        for name in ("local_radius_deg", "translation_radius", "fallback_score", "shell_weight"):
+        for name in ("local_radius_deg", "translation_radius", "fallback_score", "shell_weight", "fine_blur_voxels"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value >= 0 and math.isfinite(value)):
                 raise ConfigError(f"motion.{name}: expected a number >= 0, got {value!r}")
@@ -139,21 +143,12 @@ def estimate_motion(
     robust Kabsch, 2 axis search, 1 point search, 0 6-DoF search. Returns a RigidMotion ()
     and its ``config.score_mode`` score: the agreement of region and shell with the target.
     """
-    check_shape("ref_points", ref_points, ("P", 3))
-    check_shape("cur_points", cur_points, ("P", 3))
     scorer = _Scorer.build(region, target, grid, config, ref_hull=ref_hull)
     inits = _check_init(init, scorer)
-    present = ~(torch.isnan(ref_points).any(-1) | torch.isnan(cur_points).any(-1))
-    ref = ref_points[present].to(scorer.dtype)
-    cur = cur_points[present].to(device=ref.device, dtype=scorer.dtype)
-    check_finite("ref_points", ref)
-    check_finite("cur_points", cur)
-    ref, cur = ref.to(scorer.device), cur.to(scorer.device)
+    ref, cur = _present_points(ref_points, cur_points, scorer)
     if ref.shape[0] >= 3:
         motion = _solve_many_points(ref, cur, scorer, inits, config)
         return motion, scorer.score_one(motion)
-    if ref.shape[0] == 2 and float((ref[1] - ref[0]).norm()) < config.degenerate_distance:
-        ref, cur = ref.mean(0, keepdim=True), cur.mean(0, keepdim=True)
     start = scorer.best_of(inits)
     if ref.shape[0] == 2:
         motion = search_axis(ref, cur, scorer, start, config)
@@ -172,20 +167,54 @@ def refine_motion(
     config: MotionSearchConfig = MotionSearchConfig(),
     weights: torch.Tensor | None = None,
     ref_hull: torch.Tensor | None = None,
+    ref_points: torch.Tensor | None = None,
+    cur_points: torch.Tensor | None = None,
 ) -> tuple[RigidMotion, float]:
-    """Local 6-DoF refinement of ``init`` () (or the best of (M,)) against a segment's voxel set.
+    """Local refinement of ``init`` () (or the best of (M,)) against a segment's whole voxel set.
 
     region (V, 3) reference-frame voxel centres of the segment; target (X, Y, Z) bool (or
     float) frame-k hull on ``grid``; weights (V,) or None; ref_hull (X, Y, Z) or None as in
-    ``estimate_motion``. A 3^6 stencil of rotations (about the moved centroid) and
-    translations, ``config.fine_mode`` score, steps halved from ``refine_*_step`` to
-    ``final_*_step``. Returns the motion () and its ``config.score_mode`` score.
+    ``estimate_motion``. Without points: a 3^6 stencil of rotations (about the moved
+    centroid) and translations, ``config.fine_mode`` score, steps halved from
+    ``refine_*_step`` to ``final_*_step``. With the cluster's points ref_points, cur_points
+    (P, 3) (NaN rows missing) the refinement keeps them in place, since a volume alone
+    leaves near-symmetric segments free to turn: 2 present points refine the angle about
+    their axis, 1 the rotation about it, 3 or more fix the motion (returned as is).
+    Returns the motion () and its ``config.score_mode`` score.
     """
     scorer = _Scorer.build(region, target, grid, config, weights, ref_hull)
     start = scorer.best_of(_check_init(init, scorer))
-    motion = _stencil_free(scorer, start, math.radians(config.refine_rotation_step_deg),
-                           config.refine_translation_step * grid.voxel_size, config)
+    ref, cur = _present_points(ref_points, cur_points, scorer)
+    if ref.shape[0] >= 3:
+        motion = start
+    elif ref.shape[0] == 2:
+        motion = search_axis(ref, cur, scorer, start, config, coarse=False)
+    elif ref.shape[0] == 1:
+        motion = search_point(ref[0], cur[0], scorer, start, config, coarse=False)
+    else:
+        motion = _stencil_free(scorer, start, math.radians(config.refine_rotation_step_deg),
+                               config.refine_translation_step * grid.voxel_size, config)
     return motion, scorer.score_one(motion)
+
+
+def _present_points(ref_points, cur_points, scorer) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rows (P', 3) present in both, on the scorer's device and dtype, degenerate pairs merged."""
+    if ref_points is None and cur_points is None:
+        empty = torch.zeros(0, 3, device=scorer.device, dtype=scorer.dtype)
+        return empty, empty
+    if ref_points is None or cur_points is None:
+        raise ShapeError("ref_points and cur_points: expected both or neither")
+    check_shape("ref_points", ref_points, ("P", 3))
+    check_shape("cur_points", cur_points, (ref_points.shape[0], 3))
+    cur_points = cur_points.to(ref_points.device)
+    present = ~(torch.isnan(ref_points).any(-1) | torch.isnan(cur_points).any(-1))
+    ref = ref_points[present].to(device=scorer.device, dtype=scorer.dtype)
+    cur = cur_points[present].to(device=scorer.device, dtype=scorer.dtype)
+    check_finite("ref_points", ref)
+    check_finite("cur_points", cur)
+    if ref.shape[0] == 2 and float((ref[1] - ref[0]).norm()) < scorer.config.degenerate_distance:
+        ref, cur = ref.mean(0, keepdim=True), cur.mean(0, keepdim=True)
+    return ref, cur
 
 
 def region_near_points(ref_hull_points: torch.Tensor, points: torch.Tensor, radius: float,
@@ -296,8 +325,8 @@ def track_motions(
 
 
 def search_axis(ref: torch.Tensor, cur: torch.Tensor, scorer: _Scorer, init: RigidMotion,
-                config: MotionSearchConfig) -> RigidMotion:
-    """2 points ref, cur (2, 3): the angle about the pair's frame-k axis, coarse to fine."""
+                config: MotionSearchConfig, coarse: bool = True) -> RigidMotion:
+    """2 points ref, cur (2, 3): the angle about the pair's frame-k axis, coarse (full circle) to fine."""
     u = ref[1] - ref[0]
     u = u / u.norm()
     u_cur = cur[1] - cur[0]
@@ -309,31 +338,36 @@ def search_axis(ref: torch.Tensor, cur: torch.Tensor, scorer: _Scorer, init: Rig
         R = axis_angle_to_matrix(theta[:, None] * u_cur) @ R0  # (K, 3, 3)
         return RigidMotion(R, mid_cur - R @ mid)
 
-    coarse = math.radians(config.axis_coarse_step_deg)
-    n = int(math.ceil(math.pi / coarse))
-    theta = _signed_range(n, coarse, scorer)  # full circle, nearest the guess first
-    best = theta[int(scorer.coarse(motions(theta)).argmax())]
+    best = torch.zeros((), device=scorer.device, dtype=scorer.dtype)
+    if coarse:
+        step = math.radians(config.axis_coarse_step_deg)
+        theta = _signed_range(int(math.ceil(math.pi / step)), step, scorer)  # full circle, nearest the guess first
+        best = theta[int(scorer.coarse(motions(theta)).argmax())]
     fine = math.radians(config.axis_fine_step_deg)
-    m = int(math.ceil(coarse / fine))
+    m = int(math.ceil(math.radians(config.axis_fine_span_deg) / fine))
     theta = best + _signed_range(m, fine, scorer)
     best = theta[int(scorer.fine(motions(theta)).argmax())]
     return motions(best.reshape(1))[0]
 
 
 def search_point(ref: torch.Tensor, cur: torch.Tensor, scorer: _Scorer, init: RigidMotion,
-                 config: MotionSearchConfig) -> RigidMotion:
+                 config: MotionSearchConfig, coarse: bool = True) -> RigidMotion:
     """1 point ref, cur (3,): rotations about it, locally around ``init``, SO(3) grid as fallback."""
 
     def about(R: torch.Tensor) -> RigidMotion:
         return RigidMotion(R, cur - R @ ref)
 
+    if not coarse:
+        R = _stencil_rotation(scorer, init.R, about, math.radians(config.refine_rotation_step_deg), config)
+        return about(R[None])[0]
     step = math.radians(config.local_step_deg)
     omega = _ball(math.radians(config.local_radius_deg), step, scorer)  # (M, 3)
     candidates = axis_angle_to_matrix(omega) @ init.R
     scores = scorer.coarse(about(candidates))
     best = int(scores.argmax())
     R = candidates[best]
-    if float(scores[best]) < config.fallback_score:
+    on_rim = float(omega[best].norm()) > math.radians(config.local_radius_deg) - step
+    if float(scores[best]) < config.fallback_score or on_rim:
         grid = _so3_grid(config.so3_grid_size, scorer)
         global_scores = scorer.coarse(about(grid))
         g = int(global_scores.argmax())
@@ -426,21 +460,39 @@ def _stencil_free(scorer, motion: RigidMotion, rot_step: float, trans_step: floa
 
 
 class _Scorer:
-    """A band (region plus its empty shell) and a target prepared once; scores in two modes."""
+    """A band (region plus its empty shell) and a target prepared once, scored two ways.
 
-    def __init__(self, target: OccupancyTarget, points, weights, values, config: MotionSearchConfig):
+    Coarse: ``score_mode`` on the target as given. Fine: ``fine_mode`` on the target blurred
+    by ``fine_blur_voxels``, against the reference hull blurred the same way (sampled at the
+    band points), so the fine score compares two smooth fields.
+    """
+
+    def __init__(self, region, target, grid: VoxelGrid, config: MotionSearchConfig, weights, ref_hull):
         self.config = config
-        self.full = target.region(points, weights, values)
+        dtype = region.dtype
+        points, weights, values = _band(region, grid, ref_hull, config, weights)
+        coarse = OccupancyTarget(target, grid.origin, grid.voxel_size, dtype=dtype)
+        self.full = coarse.region(points, weights, values)
         V = points.shape[0]
         stride = -(-V // config.coarse_max_points) if V else 1
         if stride == 1:
             self.sub = self.full
         else:
-            self.sub = target.region(points[::stride], None if weights is None else weights[::stride],
+            self.sub = coarse.region(points[::stride], None if weights is None else weights[::stride],
                                      values[::stride])
+        sigma = config.fine_blur_voxels
+        if sigma > 0:
+            fine = OccupancyTarget(_blur(target.to(dtype), sigma), grid.origin, grid.voxel_size, dtype=dtype)
+            if ref_hull is not None:
+                blurred = OccupancyTarget(_blur(ref_hull.to(device=target.device, dtype=dtype), sigma),
+                                          grid.origin, grid.voxel_size, dtype=dtype)
+                values = blurred.sample(points, config.fine_mode)
+            self.fine_region = fine.region(points, weights, values)
+        else:
+            self.fine_region = self.full
         self.centroid = self.full.centroid
-        self.voxel_size = target.voxel_size
-        self.dtype = target.dtype
+        self.voxel_size = grid.voxel_size
+        self.dtype = dtype
         self.device = target.device
 
     @classmethod
@@ -458,9 +510,7 @@ class _Scorer:
         dtype = region.dtype if region.is_floating_point() else torch.float32
         region = region.to(device=target.device, dtype=dtype)
         check_finite("region", region)
-        points, weights, values = _band(region, grid, ref_hull, config, weights)
-        occupancy = OccupancyTarget(target, grid.origin, grid.voxel_size, dtype=dtype)
-        return cls(occupancy, points, weights, values, config)
+        return cls(region, target, grid, config, weights, ref_hull)
 
     def _score(self, region, motion: RigidMotion, mode: str) -> torch.Tensor:
         c = self.config
@@ -471,7 +521,7 @@ class _Scorer:
         return self._score(self.sub, motion, self.config.score_mode)
 
     def fine(self, motion: RigidMotion) -> torch.Tensor:
-        return self._score(self.full, motion, self.config.fine_mode)
+        return self._score(self.fine_region, motion, self.config.fine_mode)
 
     def score_one(self, motion: RigidMotion) -> float:
         return float(self._score(self.full, RigidMotion(motion.R[None], motion.t[None]), self.config.score_mode)[0])
@@ -481,6 +531,19 @@ class _Scorer:
         if inits.batch_shape[0] == 1:
             return inits[0]
         return inits[int(self.fine(inits).argmax())]
+
+
+def _blur(occupancy: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Separable Gaussian blur (sigma in voxels) of an occupancy (X, Y, Z), zero outside the grid."""
+    r = max(1, int(math.ceil(3 * sigma)))
+    x = torch.arange(-r, r + 1, device=occupancy.device, dtype=occupancy.dtype)
+    g = torch.exp(-x.square() / (2 * sigma**2))
+    g = g / g.sum()
+    v = occupancy[None, None]
+    v = F.conv3d(F.pad(v, (0, 0, 0, 0, r, r)), g.view(1, 1, -1, 1, 1))
+    v = F.conv3d(F.pad(v, (0, 0, r, r, 0, 0)), g.view(1, 1, 1, -1, 1))
+    v = F.conv3d(F.pad(v, (r, r, 0, 0, 0, 0)), g.view(1, 1, 1, 1, -1))
+    return v[0, 0].clamp(0, 1)
 
 
 def _check_hull(name: str, hull, grid: VoxelGrid) -> None:

@@ -142,6 +142,20 @@ class OccupancyTarget:
     def device(self) -> torch.device:
         return self.table.device
 
+    def sample(self, points: torch.Tensor, mode: str = "trilinear") -> torch.Tensor:
+        """Occupancy (N,) at world points (N, 3), by the conventions of ``mode``."""
+        check_shape("points", points, ("N", 3))
+        if mode not in MODES:
+            raise ConfigError(f"mode: expected one of {MODES}, got {mode!r}")
+        u = (points.to(device=self.device, dtype=self.dtype) - self.origin) / self.voxel_size + 1  # padded index
+        size = torch.tensor(self.padded.shape, device=self.device, dtype=self.dtype)
+        if mode == "nearest":
+            ijk = torch.minimum(torch.floor(u + 0.5).clamp_min(0), size - 1).long()
+            return self.padded[ijk.unbind(-1)]
+        grid = (2 * u / (size - 1) - 1).flip(-1).reshape(1, 1, 1, -1, 3)  # (z, y, x) order
+        s = F.grid_sample(self.padded[None, None], grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        return s.reshape(-1)
+
     def region(self, points: torch.Tensor, weights: torch.Tensor | None = None,
                values: torch.Tensor | None = None) -> ScoredRegion:
         """Prepare region points (V, 3) (weights (V,), values (V,)) for scoring against this target."""

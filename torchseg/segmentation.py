@@ -25,7 +25,7 @@ import torch
 
 from .errors import ConfigError
 from .grid import VoxelGrid
-from .labelling import component_sizes, components_touching, connected_components
+from .labelling import connected_components
 from .motion import RigidMotion
 from .motion_search import MotionSearchConfig, estimate_motion, refine_motion, region_near_points
 from .triangulation import Tracks
@@ -39,8 +39,8 @@ REFINE_CHOICES = ("auto", "always", "never")
 class SegmentationConfig:
     """Tunables of the volume segmentation stage."""
 
-    tolerance_voxels: float = 1.0
-    """a moved voxel counts as inside when its centre lands within this distance (voxels) of the frame-k hull"""
+    tolerance_voxels: int = 1
+    """a moved voxel centre is inside when an occupied frame-k voxel centre is within this L-inf distance (voxels)"""
     connectivity: int = 26
     """voxel connectivity (6, 18 or 26) joining a segment's consistent voxels to its seeds"""
     seed_radius_voxels: float = 1.5
@@ -66,11 +66,11 @@ class SegmentationConfig:
                               f"got {self.refine_motions!r}")
         if self.connectivity not in (6, 18, 26):
             raise ConfigError(f"segmentation.connectivity: expected one of (6, 18, 26), got {self.connectivity!r}")
-        for name in ("min_region_voxels", "max_new_segments", "chunk_bytes"):
+        for name in ("tolerance_voxels", "min_region_voxels", "max_new_segments", "chunk_bytes"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ConfigError(f"segmentation.{name}: expected an integer >= 0, got {v!r}")
-        for name in ("tolerance_voxels", "seed_radius_voxels", "min_core_consistency", "new_segment_volume", "new_segment_fraction"):
+        for name in ("seed_radius_voxels", "min_core_consistency", "new_segment_volume", "new_segment_fraction"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
                 raise ConfigError(f"segmentation.{name}: expected a finite number >= 0, got {v!r}")
@@ -89,7 +89,7 @@ class Segment:
     skipped: set[int] = field(default_factory=set)
     """folded frames whose motion this segment's core rejected"""
     origin: torch.Tensor | None = None
-    """(X, Y, Z) bool: the unclaimed region a point-less segment was found as"""
+    """(V,) bool over the reference hull voxels: the unclaimed region a point-less segment was found as"""
 
 
 @dataclass
@@ -117,7 +117,7 @@ class SegmentationState:
     hulls: dict = field(default_factory=dict)
     """frame -> hull (X, Y, Z) bool of each folded frame"""
     targets: dict = field(default_factory=dict)
-    """frame -> that hull dilated by the tolerance"""
+    """frame -> ``tolerance_table`` of that hull"""
 
     @property
     def claims(self) -> torch.Tensor:
@@ -188,7 +188,7 @@ def fold_frame(state: SegmentationState, frame: int, hull: torch.Tensor, cluster
     regions into new segments without points.
     """
     state.hulls[frame] = hull
-    state.targets[frame] = _dilate(hull, config.tolerance_voxels)
+    state.targets[frame] = tolerance_table(hull, config.tolerance_voxels)
     _follow_splits(state, clusters, config, motion_config)
     state.folded.append(frame)
     for seg in state.segments:
@@ -331,7 +331,7 @@ def _region(state, seg: Segment, config, motion_config) -> torch.Tensor:
         if int(near.sum()) > 0:
             return state.hull_points[near]
     if seg.origin is not None:
-        return state.grid.index_to_world(seg.origin.nonzero().to(state.hull_points.dtype))
+        return state.hull_points[seg.origin]
     return state.hull_points
 
 
@@ -348,7 +348,9 @@ def _neighbour_motions(state, seg: Segment, frame: int) -> list[RigidMotion]:
     """Motions at ``frame`` of the segments touching a point-less segment's region (0-point search starts)."""
     if seg.origin is None:
         return []
-    near = _dilate(seg.origin, 1)[tuple(state.hull_index.unbind(1))]
+    vol = torch.zeros(state.grid.shape, dtype=torch.bool, device=seg.origin.device)
+    _scatter(vol, state.hull_index, seg.origin)
+    near = _dilate(vol, 1)[tuple(state.hull_index.unbind(1))]
     out = []
     touching = (state.masks & near).sum(1)
     for row in touching.argsort(descending=True).tolist():
@@ -371,7 +373,8 @@ def _consistent_rows(state, config) -> torch.Tensor:
         rows = [s for s, tt in todo if tt == t]
         if rows:
             motions = RigidMotion.stack([state.segments[s].motions[frame] for s in rows])
-            inside = lands_inside(state.hull_points, motions, state.targets[frame], state.grid, config.chunk_bytes)
+            inside = lands_inside(state.hull_points, motions, state.targets[frame], state.grid,
+                                  config.tolerance_voxels, config.chunk_bytes)
             for s, row in zip(rows, inside):
                 state.consistency[(state.segments[s].id, frame)] = row
         for s in range(S):
@@ -416,25 +419,37 @@ def _cores(state, config) -> torch.Tensor:
                 if p.shape[0]:
                     out[s, torch.cdist(p, state.hull_points).argmin(1)] = True
         elif seg.origin is not None:
-            out[s] = seg.origin[tuple(state.hull_index.unbind(1))]
+            out[s] = seg.origin
     return out
+
+
+def _components(state, voxels: torch.Tensor, connectivity: int) -> tuple[torch.Tensor, int]:
+    """Connected components of a subset (V,) bool of the reference hull voxels: (V,) labels, n.
+
+    Labelled inside the hull's bounding box only, which is much smaller than the grid.
+    """
+    lo = state.hull_index.min(0).values
+    local = state.hull_index - lo
+    box = torch.zeros(*(local.max(0).values + 1).tolist(), dtype=torch.bool, device=voxels.device)
+    box[local[:, 0], local[:, 1], local[:, 2]] = voxels
+    labels, n = connected_components(box, connectivity)
+    return labels[local[:, 0], local[:, 1], local[:, 2]].long(), n
 
 
 def _connected_to(state, keep: torch.Tensor, seeds: torch.Tensor, config) -> torch.Tensor:
     """(V,) bool: the voxels of ``keep`` in connected components that hold a seed voxel."""
-    vol = torch.zeros(state.grid.shape, dtype=torch.bool, device=keep.device)
-    idx = state.hull_index
-    vol[idx[:, 0], idx[:, 1], idx[:, 2]] = keep
-    labels, n = connected_components(vol, config.connectivity)
+    labels, n = _components(state, keep, config.connectivity)
     if n == 0:
         return keep
-    seed_vol = torch.zeros_like(vol)
-    seed_vol[idx[:, 0], idx[:, 1], idx[:, 2]] = seeds & keep
-    if not bool(seed_vol.any()):  # the seeds were all rejected: keep the largest component
-        sizes = component_sizes(labels, n)
+    hit = labels[seeds & keep]
+    if hit.numel() == 0:  # the seeds were all rejected: keep the largest component
+        sizes = torch.bincount(labels, minlength=n + 1)
         sizes[0] = 0
-        return (labels == sizes.argmax())[idx[:, 0], idx[:, 1], idx[:, 2]]
-    return components_touching(labels, seed_vol)[idx[:, 0], idx[:, 1], idx[:, 2]]
+        return labels == sizes.argmax()
+    chosen = torch.zeros(n + 1, dtype=torch.bool, device=keep.device)
+    chosen[hit] = True
+    chosen[0] = False
+    return chosen[labels]
 
 
 def _discover_segments(state, config, motion_config) -> None:
@@ -444,14 +459,11 @@ def _discover_segments(state, config, motion_config) -> None:
     unclaimed = state.claims == 0
     if not bool(unclaimed.any()):
         return
-    vol = torch.zeros(state.grid.shape, dtype=torch.bool, device=unclaimed.device)
-    idx = state.hull_index
-    vol[idx[:, 0], idx[:, 1], idx[:, 2]] = unclaimed
-    labels, n = connected_components(vol, config.connectivity)
-    sizes = component_sizes(labels, n)
+    labels, n = _components(state, unclaimed, config.connectivity)
+    sizes = torch.bincount(labels, minlength=n + 1)
     sizes[0] = 0
     minimum = max(config.new_segment_volume / state.grid.voxel_size**3,
-                  config.new_segment_fraction * idx.shape[0])
+                  config.new_segment_fraction * state.hull_index.shape[0])
     big = [int(i) for i in (sizes >= minimum).nonzero().squeeze(1)]
     big.sort(key=lambda i: -int(sizes[i]))
     for comp in big[: config.max_new_segments - state.created]:
@@ -529,19 +541,36 @@ def _distance_to_own(state) -> torch.Tensor:
 
 # voxel tests -------------------------------------------------------------------------
 
-def lands_inside(points: torch.Tensor, motions: RigidMotion, target: torch.Tensor, grid: VoxelGrid,
-                 chunk_bytes: int = 256 * 2**20) -> torch.Tensor:
-    """(K, V) bool: whether points (V, 3) moved by motions (K,) fall in occupied voxels of target (X, Y, Z).
+def tolerance_table(hull: torch.Tensor, tolerance: int) -> torch.Tensor:
+    """(X + 1, Y + 1, Z + 1) bool: ``table[floor(q) + 1]`` says whether an occupied voxel centre
+    of ``hull`` (X, Y, Z) lies within L-infinity distance < ``tolerance`` voxels of the point q.
 
-    The nearest voxel decides (``round`` of the continuous index); outside the grid is outside.
+    With ``tolerance`` 1 this is "the trilinear sample of the hull is > 0": one of the 8
+    voxel centres around q is occupied. ``tolerance`` 0 is exact nearest-voxel lookup
+    (then ``table[round(q)]``, no padding).
+    """
+    if tolerance <= 0:
+        return hull
+    t = int(tolerance)
+    padded = torch.nn.functional.pad(hull.float()[None, None], (t, t) * 3)
+    return torch.nn.functional.max_pool3d(padded, 2 * t, 1)[0, 0] > 0
+
+
+def lands_inside(points: torch.Tensor, motions: RigidMotion, table: torch.Tensor, grid: VoxelGrid,
+                 tolerance: int = 0, chunk_bytes: int = 256 * 2**20) -> torch.Tensor:
+    """(K, V) bool: whether points (V, 3) moved by motions (K,) land in the hull.
+
+    ``table`` is ``tolerance_table(hull, tolerance)`` of a hull on ``grid``: with tolerance
+    0 the nearest voxel must be occupied, else an occupied voxel centre must lie within
+    L-infinity distance < tolerance voxels. Beyond the grid is outside.
     """
     K, V = motions.batch_shape[0], points.shape[0]
     out = torch.zeros(K, V, dtype=torch.bool, device=points.device)
     if K == 0 or V == 0:
         return out
-    size = torch.tensor(grid.shape, device=points.device)
-    strides = torch.tensor([grid.shape[1] * grid.shape[2], grid.shape[2], 1], device=points.device)
-    flat = target.reshape(-1)
+    size = torch.tensor(table.shape, device=points.device)
+    strides = torch.tensor([table.shape[1] * table.shape[2], table.shape[2], 1], device=points.device)
+    flat = table.reshape(-1)
     q = grid.world_to_index(points)  # (V, 3) continuous index
     o = grid.origin_tensor(points.device, points.dtype)
     step = max(1, chunk_bytes // (V * 3 * 4 * 3))
@@ -550,7 +579,8 @@ def lands_inside(points: torch.Tensor, motions: RigidMotion, target: torch.Tenso
         t = motions.t[k0 : k0 + step].to(points.dtype)
         # in index units: q' = R q + (R o + t - o) / voxel_size
         shift = ((R @ o) + t - o) / grid.voxel_size  # (k, 3)
-        idx = torch.round(q @ R.transpose(-1, -2) + shift[:, None, :]).long()  # (k, V, 3)
+        moved = q @ R.transpose(-1, -2) + shift[:, None, :]  # (k, V, 3)
+        idx = (torch.floor(moved) + 1 if tolerance > 0 else torch.round(moved)).long()
         ok = ((idx >= 0) & (idx < size)).all(-1)
         lin = (idx.clamp_min(0) * strides).sum(-1).clamp_max(flat.numel() - 1)
         out[k0 : k0 + step] = ok & flat[lin]

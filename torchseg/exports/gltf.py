@@ -59,7 +59,7 @@ def to_glb(kin: Kinematics, motions: RigidMotion, meshes, frame_time: float = 1 
     blob = _Blob()
     gltf = gl.GLTF2(asset=gl.Asset(generator="torchseg"), scene=0)
     names = kin.identifiers()
-    for s, mesh in enumerate(meshes):
+    for s in range(S):
         gltf.materials.append(gl.Material(
             name=names[s], doubleSided=True,
             pbrMetallicRoughness=gl.PbrMetallicRoughness(baseColorFactor=list(PALETTE[s % len(PALETTE)]),

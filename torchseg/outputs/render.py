@@ -42,8 +42,25 @@ OUTLINE_COLOUR = "#404040"
 AMBIGUOUS = -2
 OUTSIDE = -1
 UNASSIGNED = 0
-#: Share of the picture's height (or width) that the framed box's corners may fill.
+#: Surface lighting of the 3-D pictures: a high ambient share keeps colours close to the palette.
+LIGHTING = {"ambient": 0.35, "diffuse": 0.7}
+#: Seam-closing passes of ``project_labels``: the second fills where two seams cross.
+GAP_PASSES = 2
+#: Bits of the z-buffer key of ``project_labels``: quantised depth above, label code below.
+_DEPTH_BITS, _CODE_BITS = 40, 20
+#: Bytes of temporaries per (voxel, footprint offset) pair while splatting, for chunking.
+_SPLAT_BYTES = 48
+#: Share of the picture's height (or width) that the framed object may fill.
 VIEW_FILL = 0.8
+#: Vertices per mesh followed through the frames to frame the animation.
+SWEPT_VERTICES = 2000
+#: Re-centring passes of the view fit.
+VIEW_REFINEMENTS = 3
+#: Animation floor: its gap below the lowest point (share of the scene's diagonal) and its radius
+#: (times the farthest point's distance from the centre, seen from above).
+FLOOR_GAP, FLOOR_REACH = 0.02, 1.15
+#: Length of a drawn hinge axis, in joint-sphere radii.
+HINGE_AXIS_RADII = 6
 
 
 def hex_to_rgb(colour: str) -> tuple[int, int, int]:
@@ -86,8 +103,8 @@ class RenderConfig:
     """viewing direction above the horizontal plane"""
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     """world up direction (the synthetic scenes and most capture rigs use +z)"""
-    show_edges: bool = True
-    """outline every voxel, so that the voxel size can be seen"""
+    edge_min_px: float = 7.0
+    """outline every voxel, so that the voxel size can be seen, when a voxel spans at least this many pixels"""
     edge_colour: str = "#505050"
     """colour of the voxel outlines"""
     unassigned_opacity: float = 0.3
@@ -132,8 +149,13 @@ class AnimationConfig:
 class OverlayConfig:
     """Segment labels projected onto each camera's reference silhouette (overlays/<camera>.png)."""
 
-    footprint_scale: float = 1.0
-    """side of the square splatted per voxel, in projected voxel sizes (voxel_size * focal / depth)"""
+    footprint_scale: float = 0.8
+    """side of the square splatted per voxel, in projected voxel sizes (voxel_size * focal / depth); under 1
+    because the outline of projected cubes is the extreme over a whole line of sight and so stands out
+    of the silhouette"""
+    close_gaps: bool = True
+    """fill the one-pixel seams that the under-sized squares leave between neighbouring voxels (pixels
+    whose two opposite neighbours are labelled take the front-most of the two)"""
     max_footprint_px: int = 16
     """cap on the half side of a splat in pixels, bounding the memory of the splatting"""
     label_alpha: float = 0.85
@@ -160,8 +182,9 @@ def render_segments(
     """Render the labelled hull voxels (X, Y, Z) int (FORMAT.md labels) as coloured cubes into ``path`` (PNG).
 
     Every voxel with a label other than -1 is a cube; segments take ``segment_colour``,
-    ambiguous voxels grey, unassigned ones near-white and see-through. A legend gives
-    each label's name (``names``: {id: name}) and voxel count. Returns ``path``.
+    ambiguous voxels grey, unassigned ones near-white and see-through. A key beside the
+    view gives each label's name (``names``: {id: name}) and voxel count; ``title`` (the
+    scene's name, say) heads the text at the top left. Returns ``path``.
     """
     config = config or RenderConfig()
     _check_labels(labels, grid)
@@ -175,38 +198,36 @@ def render_segments(
     flat = lab.ravel(order="F")  # VTK cell order: x fastest
     image.cell_data["label"] = flat
 
+    counts = {int(v): int(c) for v, c in zip(*np.unique(flat[flat != OUTSIDE], return_counts=True), strict=True)}
+    hull = sum(counts.values())
+    order = sorted(c for c in counts if c >= 1) + [c for c in (AMBIGUOUS, UNASSIGNED) if c in counts]
+    key = [(f"{_label_name(v, names)}: {counts[v]:,} voxels", segment_colour(v)) for v in order]
+    panel = _key_width(key, config.font_size)
     plotter = pv.Plotter(off_screen=True, window_size=list(config.window_size))
     plotter.set_background(config.background)
-    solid = np.flatnonzero((flat != OUTSIDE) & (flat != UNASSIGNED))
-    empty = np.flatnonzero(flat == UNASSIGNED)
-    for cells, opacity in ((solid, 1.0), (empty, config.unassigned_opacity)):
-        if len(cells) == 0:
-            continue
-        surface = _outer_surface(pv, image.extract_cells(cells))
-        colours = label_colours(torch.from_numpy(np.asarray(surface.cell_data["label"])))
-        surface.cell_data["rgb"] = colours.numpy()
-        plotter.add_mesh(
-            surface, scalars="rgb", rgb=True, opacity=opacity, show_edges=config.show_edges,
-            edge_color=config.edge_colour, line_width=1, show_scalar_bar=False,
-        )
-    counts = {int(v): int(c) for v, c in zip(*np.unique(flat[flat != OUTSIDE], return_counts=True))}
-    hull = sum(counts.values())
+    layers = []
+    for cells, opacity in ((np.flatnonzero((flat != OUTSIDE) & (flat != UNASSIGNED)), 1.0),
+                           (np.flatnonzero(flat == UNASSIGNED), config.unassigned_opacity)):
+        if len(cells):
+            layers.append((_outer_surface(pv, image.extract_cells(cells)), opacity))
+    voxel_px = 0.0
     if hull:
-        ijk = np.argwhere(lab != OUTSIDE)
-        lo = np.asarray(grid.origin) + grid.voxel_size * (ijk.min(0) - 0.5)
-        hi = np.asarray(grid.origin) + grid.voxel_size * (ijk.max(0) + 0.5)
-        _look(plotter, lo, hi, config.azimuth_deg, config.elevation_deg, config.up)
+        shown = np.concatenate([np.asarray(surface.points, dtype=np.float64) for surface, _ in layers])
+        voxel_px = _look(plotter, shown, config.azimuth_deg, config.elevation_deg, config.up,
+                         reserve_px=panel) * grid.voxel_size
+    for surface, opacity in layers:
+        surface.cell_data["rgb"] = label_colours(torch.from_numpy(np.asarray(surface.cell_data["label"]))).numpy()
+        plotter.add_mesh(
+            surface, scalars="rgb", rgb=True, opacity=opacity, show_edges=voxel_px >= config.edge_min_px,
+            edge_color=config.edge_colour, line_width=1, show_scalar_bar=False, reset_camera=False,
+            ambient=LIGHTING["ambient"], diffuse=LIGHTING["diffuse"], specular=0.0,
+        )
     plotter.render()
-    picture = np.asarray(plotter.screenshot(return_img=True))[..., :3]
+    view = np.asarray(plotter.screenshot(return_img=True))[..., :3]
     plotter.close()
-    order = sorted(c for c in counts if c >= 1) + [c for c in (AMBIGUOUS, UNASSIGNED) if c in counts]
-    heading = title or "Segmentation of the reference frame"
-    picture = _annotate(
-        picture,
-        [heading, f"{hull} hull voxels of {_length(grid.voxel_size)}"],
-        [(f"{_label_name(v, names)}: {counts[v]} voxels", segment_colour(v)) for v in order],
-        font_size=config.font_size,
-    )
+    lines = [title] if title else []
+    lines += ["Segmentation of the reference frame", f"{hull:,} hull voxels of {_length(grid.voxel_size)}"]
+    picture = _annotate(view, lines, key, font_size=config.font_size)
     path = Path(path)
     _save_png(path, picture)
     return path
@@ -230,24 +251,33 @@ def render_animation(
     RigidMotion (S, F) frame_k_from_ref, row s for ``segment_ids[s]`` (default: the
     sorted mesh ids). joints: joints.json content ({"joints": [...]}) or its list, each
     with ``child`` a segment id and ``center`` (3,) in reference-frame world; a joint
-    moves with its child, drawn as a sphere (and its axis, for a hinge). The camera is
-    fixed and frames everything the meshes sweep. Returns ``path``.
+    moves with its child, drawn as a sphere (and its axis, for a hinge) over the meshes.
+    The camera is fixed and frames everything the meshes sweep. Returns ``path``.
     """
     config = config or AnimationConfig()
+    if not 2 <= config.gif_colours <= 256:
+        raise ShapeError(f"gif_colours: expected 2..256, got {config.gif_colours}")
     ids = sorted(int(k) for k in meshes) if segment_ids is None else [int(v) for v in segment_ids]
     check_shape("motions", motions.t, (len(ids), None, 3))
     missing = [v for v in ids if v not in meshes]
     if missing:
         raise ShapeError(f"meshes: expected a mesh for every segment id {ids}, got none for {missing}")
     joint_list = _joint_list(joints, ids)
-    pv = _pyvista()
     F = motions.t.shape[1]
+    if F == 0:
+        raise ShapeError("motions: expected (S, F) with at least one frame, got F = 0")
+    pv = _pyvista()
     T = motions.to(device="cpu", dtype=torch.float64).matrix().numpy()  # (S, F, 4, 4)
 
-    lo, hi = _swept_bounds(meshes, ids, motions)
-    if not np.isfinite(lo).all():
+    swept = _swept_points(meshes, ids, motions)  # (P, 3)
+    if len(swept) == 0:
         raise ShapeError(f"meshes: expected at least one non-empty mesh, got none with vertices for ids {ids}")
+    lo, hi = swept.min(0), swept.max(0)
     diagonal = max(float(np.linalg.norm(hi - lo)), 1e-6)
+    key = [(_label_name(v, names), segment_colour(v)) for v in ids]
+    if joint_list:
+        key.append(("joint", config.joint_colour))
+    panel = _key_width(key, config.font_size)
     plotter = pv.Plotter(off_screen=True, window_size=list(config.window_size))
     plotter.set_background(config.background)
     actors = []  # (actor, segment row, transform applied before the segment's motion)
@@ -257,7 +287,8 @@ def render_animation(
             continue
         faces = np.hstack([np.full((len(mesh.faces), 1), 3), np.asarray(mesh.faces)]).ravel()
         poly = pv.PolyData(np.asarray(mesh.vertices, dtype=np.float64), faces)
-        actor = plotter.add_mesh(poly, color=segment_colour(sid), smooth_shading=True, specular=0.2)
+        actor = plotter.add_mesh(poly, color=segment_colour(sid), smooth_shading=True, specular=0.2,
+                                 ambient=LIGHTING["ambient"], diffuse=LIGHTING["diffuse"])
         actors.append((actor, s, np.eye(4)))
     if joint_list:
         # joints sit inside the body: a second render layer draws them over the meshes, X-ray style
@@ -273,8 +304,8 @@ def render_animation(
             shapes = [pv.Sphere(radius=radius, center=(0, 0, 0))]
             if joint["axis"] is not None:
                 axis = np.asarray(joint["axis"], dtype=np.float64)
-                shapes.append(pv.Tube(pointa=tuple(-3 * radius * axis), pointb=tuple(3 * radius * axis),
-                                      radius=radius / 3))
+                half = HINGE_AXIS_RADII / 2 * radius
+                shapes.append(pv.Tube(pointa=tuple(-half * axis), pointb=tuple(half * axis), radius=radius / 3))
             for shape in shapes:
                 actor = pv.Actor(mapper=pv.DataSetMapper(shape.compute_normals()))
                 actor.prop.color = config.joint_colour
@@ -285,22 +316,20 @@ def render_animation(
         up = np.asarray(config.up, dtype=np.float64)
         up = up / np.linalg.norm(up)
         centre = (lo + hi) / 2
-        corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(-1, 3)
-        low = float((corners @ up).min()) - 0.02 * diagonal
-        plotter.add_mesh(pv.Disc(center=centre - (centre @ up - low) * up, inner=0, outer=0.6 * diagonal,
+        low = float((swept @ up).min()) - FLOOR_GAP * diagonal
+        flat = swept - centre - np.outer((swept - centre) @ up, up)  # the points seen from above
+        reach = FLOOR_REACH * float(np.linalg.norm(flat, axis=1).max()) + FLOOR_GAP * diagonal
+        plotter.add_mesh(pv.Disc(center=centre - (centre @ up - low) * up, inner=0, outer=reach,
                                  normal=up, c_res=96), color=config.floor_colour, lighting=False)
-    _look(plotter, lo, hi, config.azimuth_deg, config.elevation_deg, config.up)
+    _look(plotter, swept, config.azimuth_deg, config.elevation_deg, config.up, reserve_px=panel)
 
-    key = [(_label_name(v, names), segment_colour(v)) for v in ids]
-    if joint_list:
-        key.append(("joint", config.joint_colour))
     frames = []
     for f in range(F):  # one rendered picture per frame
         for actor, s, before in actors:
             actor.user_matrix = T[s, f] @ before
         plotter.render()
-        picture = np.asarray(plotter.screenshot(return_img=True))[..., :3]
-        frames.append(_annotate(picture, [f"frame {f} of {F - 1}"], key, font_size=config.font_size))
+        view = np.asarray(plotter.screenshot(return_img=True))[..., :3]
+        frames.append(_annotate(view, [f"frame {f} of {F - 1}"], key, font_size=config.font_size))
     plotter.close()
     path = Path(path)
     _write_gif(path, frames, config)
@@ -310,8 +339,6 @@ def render_animation(
 def _write_gif(path: Path, frames: list[np.ndarray], config: AnimationConfig) -> None:
     from PIL import Image
 
-    if not 2 <= config.gif_colours <= 256:
-        raise ShapeError(f"gif_colours: expected 2..256, got {config.gif_colours}")
     pictures = [Image.fromarray(f) for f in frames]
     # one palette from a strip of all frames, so that no frame's colours drift
     strip = Image.fromarray(np.concatenate([f[::4, ::4] for f in frames], axis=0))
@@ -321,18 +348,17 @@ def _write_gif(path: Path, frames: list[np.ndarray], config: AnimationConfig) ->
                     loop=0, optimize=False)
 
 
-def _swept_bounds(meshes, ids, motions: RigidMotion) -> tuple[np.ndarray, np.ndarray]:
-    """World box (3,), (3,) holding every mesh at every frame (inf, -inf when there is nothing)."""
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
-    for s, sid in enumerate(ids):  # S segments; each moves all its vertices through all F frames at once
+def _swept_points(meshes, ids, motions: RigidMotion, per_mesh: int = SWEPT_VERTICES) -> np.ndarray:
+    """World points (P, 3): up to ``per_mesh`` vertices of every mesh moved to every frame."""
+    out = [np.zeros((0, 3))]
+    for s, sid in enumerate(ids):  # S segments; each moves its vertices through all F frames at once
         v = np.asarray(meshes[sid].vertices, dtype=np.float64)
         if len(v) == 0:
             continue
+        v = v[:: max(1, len(v) // per_mesh)]
         moved = motions[s].to(device="cpu", dtype=torch.float64).apply(torch.from_numpy(v)[None])  # (F, n, 3)
-        lo = np.minimum(lo, moved.amin((0, 1)).numpy())
-        hi = np.maximum(hi, moved.amax((0, 1)).numpy())
-    return lo, hi
+        out.append(moved.reshape(-1, 3).numpy())
+    return np.concatenate(out)
 
 
 def _joint_list(joints, ids: list[int]) -> list[dict]:
@@ -365,10 +391,12 @@ def project_labels(
 ) -> torch.Tensor:
     """Label images (C, H, W) long of the labelled voxels seen by every camera, z-buffered.
 
-    labels: (X, Y, Z) int (FORMAT.md); every voxel with a label other than -1 is splatted
-    as a square of side ``footprint_scale * voxel_size * fx / depth`` pixels around its
-    projected centre; the front-most voxel wins each pixel. Pixels no voxel reaches get
-    -1. (H, W) = ``cameras.image_size``; on the labels' device.
+    labels: (X, Y, Z) int (FORMAT.md); every surface voxel (a label other than -1 with a
+    face neighbour at -1 or off the grid: an enclosed voxel is never the front-most) is
+    splatted as a square of side ``footprint_scale * voxel_size * fx / depth`` pixels
+    around its projected centre; the front-most voxel wins each pixel; with ``close_gaps``
+    one-pixel seams between splats are filled. Pixels no voxel reaches get -1.
+    (H, W) = ``cameras.image_size``; on the labels' device.
     """
     config = config or OverlayConfig()
     _check_labels(labels, grid)
@@ -377,41 +405,71 @@ def project_labels(
     H, W = cameras.image_size
     C = len(cameras)
     occupied = labels != OUTSIDE
-    ijk = occupied.nonzero()  # (V, 3)
-    codes = labels[occupied].long() - AMBIGUOUS + 1  # > 0 for every label, so 0 can mean "none"
+    shown = occupied & ~_enclosed(occupied)
+    ijk = shown.nonzero()  # (V, 3)
+    codes = labels[shown].long() - AMBIGUOUS  # 0.. for -2, 0, 1, 2, ...
+    if codes.numel() and int(codes.max()) >= 1 << _CODE_BITS:
+        raise ShapeError(f"labels: expected segment ids below {(1 << _CODE_BITS) + AMBIGUOUS}, got {int(labels.max())}")
     centres = grid.index_to_world(ijk.to(torch.float32))  # (V, 3)
-    out = torch.zeros(C, H * W, dtype=torch.long, device=device)
-    if ijk.shape[0] == 0:
-        return out.reshape(C, H, W) - 1
+    empty = torch.iinfo(torch.long).max
+    out = torch.full((C, H * W), empty, dtype=torch.long, device=device)
     res = cameras.resolution_tensor()
-    for c in range(C):  # C cameras; every voxel of one camera is splatted at once, chunked
+    for c in range(C if ijk.shape[0] else 0):  # C cameras; all voxels of one camera are splatted at once, chunked
         uv, depth = cameras.select([c]).project(centres)  # (1, V, 2), (1, V)
         uv, depth = uv[0], depth[0]
+        front = depth > 0
+        if not bool(front.any()):
+            continue
         focal = cameras.K[c, [0, 1], [0, 1]].abs().max()
         half = (0.5 * config.footprint_scale * grid.voxel_size * focal / depth.clamp_min(1e-9))
         half = half.clamp(max=config.max_footprint_px)
-        front = depth > 0
-        reach = int(math.ceil(float(half[front].max()))) if bool(front.any()) else 0
+        reach = int(math.ceil(float(half[front].max())))
         offsets = torch.arange(-reach, reach + 1, device=device)
         offsets = torch.stack(torch.meshgrid(offsets, offsets, indexing="ij"), -1).reshape(-1, 2)  # (O, 2)
+        # one z-buffer pass: the key orders by depth (high bits), then by label code (low bits) so that
+        # exact depth ties resolve the same way on every run and device
+        far = depth[front].max().clamp_min(1e-9)
+        quantised = (depth.clamp_min(0) / far * ((1 << _DEPTH_BITS) - 1)).long()
+        key = (quantised << _CODE_BITS) | codes  # (V,)
         width, height = int(res[c, 0]), int(res[c, 1])
-        step = max(1, config.chunk_bytes // (offsets.shape[0] * 40))  # ~40 bytes per splat across the temporaries
-        zbuf = torch.full((H * W,), torch.inf, device=device, dtype=depth.dtype)
-        for phase in ("depth", "label"):
-            for start in range(0, uv.shape[0], step):
-                sl = slice(start, start + step)
-                pix, keep = _splat(uv[sl], half[sl], front[sl], offsets, width, height)
-                flat = (pix[..., 1] * W + pix[..., 0])[keep]  # (M,)
-                d = depth[sl, None].expand_as(keep)[keep]
-                if phase == "depth":
-                    zbuf.scatter_reduce_(0, flat, d, reduce="amin")
-                else:
-                    win = d <= zbuf[flat]
-                    lab = codes[sl, None].expand_as(keep)[keep]
-                    # max over exact depth ties keeps the picture deterministic
-                    out[c].scatter_reduce_(0, flat[win], lab[win], reduce="amax")
+        step = max(1, config.chunk_bytes // (offsets.shape[0] * _SPLAT_BYTES))
+        for start in range(0, uv.shape[0], step):
+            sl = slice(start, start + step)
+            pix, keep = _splat(uv[sl], half[sl], front[sl], offsets, width, height)
+            flat = (pix[..., 1] * W + pix[..., 0])[keep]  # (M,)
+            out[c].scatter_reduce_(0, flat, key[sl, None].expand_as(keep)[keep], reduce="amin")
     out = out.reshape(C, H, W)
-    return torch.where(out > 0, out - 1 + AMBIGUOUS, torch.full_like(out, OUTSIDE))
+    for _ in range(GAP_PASSES if config.close_gaps else 0):
+        out = _close_gaps(out, empty)
+    label = (out & ((1 << _CODE_BITS) - 1)) + AMBIGUOUS
+    return torch.where(out == empty, torch.full_like(out, OUTSIDE), label)
+
+
+def _close_gaps(keys: torch.Tensor, empty: int) -> torch.Tensor:
+    """Fill each empty pixel of keys (C, H, W) whose left and right, or upper and lower, neighbours
+    are both set, with the front-most (smallest) of those keys: the one-pixel seams that slightly
+    shrunken splats leave between neighbouring voxels."""
+    fill = torch.full_like(keys, empty)
+    pairs = (
+        (keys[:, :, :-2], keys[:, :, 2:], (slice(None), slice(None), slice(1, -1))),
+        (keys[:, :-2, :], keys[:, 2:, :], (slice(None), slice(1, -1), slice(None))),
+    )
+    for a, b, inner in pairs:
+        both = (a != empty) & (b != empty)
+        fill[inner] = torch.minimum(fill[inner], torch.where(both, torch.minimum(a, b), torch.full_like(a, empty)))
+    return torch.where(keys == empty, fill, keys)
+
+
+def _enclosed(occupied: torch.Tensor) -> torch.Tensor:
+    """(X, Y, Z) bool: occupied voxels whose six face neighbours are all occupied (off the grid is empty)."""
+    padded = torch.nn.functional.pad(occupied, (1, 1, 1, 1, 1, 1))
+    inner = padded[1:-1, 1:-1, 1:-1].clone()
+    for axis in range(3):  # the six face neighbours, two shifts per axis
+        for shift in (0, 2):
+            index = [slice(1, -1)] * 3
+            index[axis] = slice(shift, shift + occupied.shape[axis])
+            inner &= padded[tuple(index)]
+    return inner
 
 
 def _splat(uv, half, front, offsets, width, height):
@@ -486,27 +544,58 @@ def _overlay_pictures(sil: torch.Tensor, projected: torch.Tensor, alpha: float) 
     return picture.round().clamp(0, 255).to(torch.uint8)
 
 
+def _font(size: int):
+    from PIL import ImageFont
+
+    return ImageFont.load_default(size=size)
+
+
+def _key_width(key: list[tuple[str, str]], font_size: int) -> int:
+    """Width in pixels of the side panel that holds the colour key (0 without a key)."""
+    if not key:
+        return 0
+    font = _font(font_size)
+    return int(max(font.getlength(text) for text, _ in key)) + font_size + 4 * _pad(font_size)
+
+
+def _pad(font_size: int) -> int:
+    return max(3, font_size // 3)
+
+
+def _draw_key(draw, key, x0: int, font_size: int) -> None:
+    """The colour key (text, colour) from x0, top down: a swatch and its text per row."""
+    font = _font(font_size)
+    pad = _pad(font_size)
+    step = font_size + pad // 2 + 1
+    box = font_size - 2
+    for i, (text, colour) in enumerate(key):
+        y = 2 * pad + i * step
+        draw.rectangle((x0, y + 1, x0 + box, y + 1 + box), fill=colour, outline=OUTLINE_COLOUR)
+        draw.text((x0 + box + pad, y), text, fill=OUTLINE_COLOUR, font=font)
+
+
+def _draw_lines(draw, lines: list[str], font_size: int) -> None:
+    font = _font(font_size)
+    pad = _pad(font_size)
+    for i, line in enumerate(lines):
+        draw.text((pad, pad + i * (font_size + pad // 2 + 1)), line, fill=OUTLINE_COLOUR, font=font)
+
+
 def _annotate(picture: np.ndarray, lines: list[str], key: list[tuple[str, str]], *, font_size: int) -> np.ndarray:
-    """Text ``lines`` at the top left and a colour key of (text, colour) at the top right of an RGB picture."""
-    from PIL import Image, ImageDraw, ImageFont
+    """Text ``lines`` at the top left and the colour key on a white box at the top right of a picture
+    (``_key_width`` wide)."""
+    from PIL import Image, ImageDraw
 
     image = Image.fromarray(np.ascontiguousarray(picture))
     draw = ImageDraw.Draw(image)
-    font = ImageFont.load_default(size=font_size)
-    pad = max(3, font_size // 3)
-    step = font_size + pad // 2 + 1
-    for i, line in enumerate(lines):
-        draw.text((pad, pad + i * step), line, fill=OUTLINE_COLOUR, font=font)
+    _draw_lines(draw, lines, font_size)
     if key:
-        width = max(int(draw.textlength(text, font=font)) for text, _ in key)
-        box = font_size - 2
-        x0 = image.width - 2 * pad - box - pad - width
-        draw.rounded_rectangle((x0 - pad, pad // 2, image.width - pad // 2, pad + len(key) * step + pad // 2),
-                               radius=pad, fill="#ffffff", outline="#b0b0b0")
-        for i, (text, colour) in enumerate(key):
-            y = pad + i * step
-            draw.rectangle((x0, y + 1, x0 + box, y + 1 + box), fill=colour, outline=OUTLINE_COLOUR)
-            draw.text((x0 + box + pad, y), text, fill=OUTLINE_COLOUR, font=font)
+        pad = _pad(font_size)
+        x0 = image.width - _key_width(key, font_size) + pad
+        bottom = 2 * pad + len(key) * (font_size + pad // 2 + 1) + pad // 2
+        draw.rounded_rectangle((x0 - pad, pad // 2, image.width - pad // 2, bottom), radius=pad,
+                               fill="#ffffff", outline="#b0b0b0")
+        _draw_key(draw, key, x0, font_size)
     return np.asarray(image)
 
 
@@ -549,16 +638,20 @@ def _label_name(v: int, names: Mapping[int, str] | None) -> str:
     if v == UNASSIGNED:
         return "unassigned"
     name = (names or {}).get(v)
-    return f"segment {v}" + (f" ({name})" if name else "")
+    return f"{v} {name}" if name else f"segment {v}"
 
 
 def _length(metres: float) -> str:
     return f"{metres * 100:g} cm" if metres >= 0.01 else f"{metres * 1000:g} mm"
 
 
-def _look(plotter, lo, hi, azimuth_deg: float, elevation_deg: float, up, fill: float = VIEW_FILL) -> None:
-    """Point the perspective camera at the box [lo, hi] from the oblique direction, the box's
-    corners filling ``fill`` of the picture's height or width, whichever binds first."""
+def _look(plotter, points: np.ndarray, azimuth_deg: float, elevation_deg: float, up,
+          fill: float = VIEW_FILL, reserve_px: int = 0) -> float:
+    """Point the perspective camera at world points (P, 3) from the oblique direction, so that they
+    fill ``fill`` of the picture's height or width, whichever binds first, centred in the picture
+    less a column of ``reserve_px`` on its right (kept for the colour key).
+
+    Returns the picture's scale at the points' centre in pixels per metre."""
     up = np.asarray(up, dtype=np.float64)
     up = up / np.linalg.norm(up)
     ref = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -570,18 +663,26 @@ def _look(plotter, lo, hi, azimuth_deg: float, elevation_deg: float, up, fill: f
     right = np.cross(-back, up)
     right /= np.linalg.norm(right)
     screen_up = np.cross(right, -back)
-    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-    centre = (lo + hi) / 2
-    corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(-1, 3) - centre  # (8, 3)
-    camera = plotter.camera
-    tan_v = math.tan(math.radians(camera.view_angle) / 2) * fill
+    tan_v = math.tan(math.radians(plotter.camera.view_angle) / 2) * fill
     width, height = plotter.window_size
-    tan_h = tan_v * width / height
-    toward = corners @ back  # how far each corner stands out towards the eye
-    distance = max(
-        float((toward + np.abs(corners @ screen_up) / tan_v).max()),
-        float((toward + np.abs(corners @ right) / tan_h).max()),
-        1e-6,
-    )
+    reserve_px = min(reserve_px, width // 2)
+    tan_h = tan_v * (width - reserve_px) / height
+    # the view axis lands at the centre of the free part: normalised x = -reserve / width
+    plotter.camera.SetWindowCenter(reserve_px / width, 0.0)
+
+    def fit(centre):
+        """Eye distance from ``centre`` that fits every point, and the picture's centre offset (world)."""
+        rel = points - centre
+        toward = rel @ back  # how far each point stands out towards the eye
+        x, y = rel @ right, rel @ screen_up
+        distance = max(float((toward + np.abs(y) / tan_v).max()), float((toward + np.abs(x) / tan_h).max()), 1e-6)
+        sx, sy = x / (distance - toward), y / (distance - toward)  # tangents of the picture positions
+        return distance, distance * ((sx.max() + sx.min()) / 2 * right + (sy.max() + sy.min()) / 2 * screen_up)
+
+    centre = (points.min(0) + points.max(0)) / 2
+    for _ in range(VIEW_REFINEMENTS):  # perspective shifts the picture: re-centre on it
+        centre = centre + fit(centre)[1]
+    distance = fit(centre)[0]
     plotter.camera_position = [tuple(centre + distance * back), tuple(centre), tuple(screen_up)]
     plotter.reset_camera_clipping_range()
+    return fill * height / 2 / (tan_v * distance)

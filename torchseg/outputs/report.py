@@ -121,11 +121,14 @@ def svg_line_plot(
 
     series: dicts {"name", "x": (n,), "y": (n,), "colour", "dash": bool (optional)};
     non-finite y values break the line. x_ticks: (position, text) pairs, else ticks are
-    chosen at round numbers. The y axis starts at 0 when every value is non-negative.
+    chosen at round numbers. The y axis starts at 0 when every value is non-negative. A
+    key of more than one row makes the plot taller than ``height``.
     """
     left, right, bottom = 64, 16, 46
     legend_rows = _legend_layout(series, width - left - right)
-    top = 30 + 16 * (max(r for r, _ in legend_rows) + 1 if legend_rows else 0)
+    rows = max(r for r, _ in legend_rows) + 1 if legend_rows else 0
+    top = 30 + 16 * rows
+    height += 16 * max(rows - 1, 0)  # a long key adds height instead of squeezing the plot
     pw, ph = width - left - right, height - top - bottom
     xs = [float(x) for s in series for x in s["x"]]
     ys = [float(y) for s in series for y in s["y"] if math.isfinite(float(y))]
@@ -155,20 +158,23 @@ def svg_line_plot(
     for i in range(n_y + 1):
         y = y0 + i * y_step
         out.append(f'<line x1="{left}" x2="{left + pw}" y1="{py(y):.1f}" y2="{py(y):.1f}" class="grid"/>')
-        out.append(f'<text x="{left - 6}" y="{py(y) + 4:.1f}" class="tick" text-anchor="end">{_fmt_tick(y, y_step)}</text>')
+        out.append(f'<text x="{left - 6}" y="{py(y) + 4:.1f}" class="tick" text-anchor="end">'
+                   f'{_fmt_tick(y, y_step)}</text>')
     ticks = list(x_ticks) if x_ticks else _round_ticks(x0, x1)
     for x, text in ticks:
         out.append(f'<line x1="{px(x):.1f}" x2="{px(x):.1f}" y1="{top + ph}" y2="{top + ph + 4}" class="axis"/>')
         out.append(f'<text x="{px(x):.1f}" y="{top + ph + 17}" class="tick" text-anchor="middle">{_e(text)}</text>')
-    out.append(f'<polyline points="{left},{top} {left},{top + ph} {left + pw},{top + ph}" class="axis" fill="none"/>')
-    out.append(f'<text x="{left + pw / 2:.1f}" y="{height - 8}" class="label" text-anchor="middle">{_e(x_label)}</text>')
+    out.append(f'<polyline points="{left},{top} {left},{top + ph} {left + pw},{top + ph}" class="axis" '
+               f'fill="none"/>')
+    out.append(f'<text x="{left + pw / 2:.1f}" y="{height - 8}" class="label" text-anchor="middle">'
+               f'{_e(x_label)}</text>')
     out.append(f'<text transform="translate(14 {top + ph / 2:.1f}) rotate(-90)" class="label" '
                f'text-anchor="middle">{_e(y_label)}</text>')
     for s in series:
         colour = _e(s["colour"])
         dash = ' stroke-dasharray="6 4"' if s.get("dash") else ""
         runs, run = [], []
-        for x, y in zip(s["x"], s["y"]):
+        for x, y in zip(s["x"], s["y"], strict=True):
             if math.isfinite(float(y)):
                 run.append((float(x), float(y)))
             elif run:
@@ -182,7 +188,7 @@ def svg_line_plot(
             for x, y in run:
                 out.append(f'<circle cx="{px(x):.1f}" cy="{py(y):.1f}" r="3" fill="{colour}">'
                            f'<title>{_e(s["name"])}: {_fmt_value(y)} at {_fmt_value(x)}</title></circle>')
-    for s, (row, x) in zip(series, legend_rows):  # the key, in rows under the title
+    for s, (row, x) in zip(series, legend_rows, strict=True):  # the key, in rows under the title
         y = 34 + 16 * row
         dash = ' stroke-dasharray="6 4"' if s.get("dash") else ""
         out.append(f'<line x1="{left + x}" x2="{left + x + 20}" y1="{y - 4}" y2="{y - 4}" '
@@ -298,7 +304,8 @@ def _history_table(history) -> str:
         f"<td>{float(r['seconds']):.3f}</td></tr>"
         for i, r in enumerate(history)
     ]
-    return f'<details><summary>history.csv</summary><table class="numbers history">{head}{"".join(rows)}</table></details>'
+    table = f'<table class="numbers history">{head}{"".join(rows)}</table>'
+    return f"<details><summary>history.csv</summary>{table}</details>"
 
 
 def _motion_plots(motions: RigidMotion, ids, names, centroids, w, h) -> str:
@@ -417,7 +424,7 @@ body { margin: 0; font: 15px/1.5 system-ui, -apple-system, "Segoe UI", Roboto, s
        background: #ffffff; }
 header { padding: 18px 32px; border-bottom: 1px solid var(--line); background: var(--panel); }
 h1 { margin: 0; font-size: 24px; font-weight: 600; }
-main { max-width: 1220px; margin: 0 auto; padding: 8px 32px 48px; }
+main { max-width: 1400px; margin: 0 auto; padding: 8px 32px 48px; }
 section { margin-top: 28px; }
 h2 { font-size: 18px; font-weight: 600; margin: 0 0 6px; padding-bottom: 4px; border-bottom: 1px solid var(--line); }
 p.note { color: var(--muted); margin: 4px 0 12px; max-width: 900px; }
@@ -427,9 +434,7 @@ p.empty { color: var(--muted); font-style: italic; }
         min-width: 150px; }
 .card .value { font-size: 22px; font-weight: 600; font-variant-numeric: tabular-nums; }
 .card .key { color: var(--muted); font-size: 13px; }
-.pictures { display: grid; grid-template-columns: repeat(auto-fit, minmax(380px, 1fr)); gap: 16px;
-            align-items: start; }
-.pictures img { width: 100%; }
+.pictures { display: flex; flex-wrap: wrap; gap: 16px; align-items: flex-start; }
 .gallery { display: flex; flex-wrap: wrap; gap: 16px; align-items: flex-start; }
 figure { margin: 0; border: 1px solid var(--line); border-radius: 8px; padding: 8px; background: #fff; }
 figure img { display: block; max-width: 100%; height: auto; }

@@ -1,0 +1,123 @@
+"""The command line: outputs in FORMAT.md's layout, bad input refused in one line, atomic writes."""
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from torchseg import run as cli
+from torchseg.synthetic import make_scene
+
+QUICK = ["--quiet", "--set", "hull.voxel_size=0.02"]
+NO_PICTURES = ["--set", "output.animation=false", "--set", "output.overlays=false", "--set", "output.render=false"]
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    return make_scene("arm", "small").write(tmp_path_factory.mktemp("scenes") / "arm")
+
+
+@pytest.fixture(scope="module")
+def run_dir(scene_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "arm"
+    assert cli.main(["--scene", str(scene_dir), "--out", str(out), *QUICK]) == 0
+    return out
+
+
+def test_run_folder_follows_the_format(run_dir):
+    for name in ("segmentation.npz", "segments.json", "history.csv", "joints.json", "model.bvh", "model.urdf",
+                 "model.glb", "render.png", "report.html", "animation.gif"):
+        assert (run_dir / name).is_file(), name
+    npz = np.load(run_dir / "segmentation.npz")
+    labels = npz["labels"]
+    assert labels.dtype == np.int16 and labels.ndim == 3
+    assert npz["origin"].dtype == np.float64 and npz["origin"].shape == (3,)
+    assert npz["voxel_size"].dtype == np.float64 and npz["voxel_size"].shape == ()
+    assert npz["resolved"].dtype == np.int16 and npz["confidence"].dtype == np.float32
+    seg = json.loads((run_dir / "segments.json").read_text())
+    ids = [s["id"] for s in seg["segments"]]
+    assert ids == [1, 2] and npz["membership"].shape == (2, *labels.shape)
+    assert set(np.unique(labels)) <= {-2, -1, 0, 1, 2}
+    assert seg["ambiguous_voxels"] == int((labels == -2).sum())
+    assert seg["unassigned_voxels"] == int((labels == 0).sum())
+    for s in seg["segments"]:
+        assert s["voxels"] == int((labels == s["id"]).sum())
+        assert [m["frame"] for m in s["motion"]] == seg["frames"] == list(range(11))
+        assert np.allclose(np.asarray(s["motion"][0]["R"]), np.eye(3), atol=1e-6)
+        assert len(s["points"]) == 4
+    for s in seg["segments"]:
+        assert (run_dir / "segments" / f"{s['id']}.ply").is_file()
+    rows = list(csv.DictReader(open(run_dir / "history.csv")))
+    assert list(rows[0]) == ["frame", "ambiguous_voxels", "unassigned_voxels", "segments", "seconds"]
+    assert [int(r["frame"]) for r in rows] == list(range(1, 11))
+    joints = json.loads((run_dir / "joints.json").read_text())
+    assert joints["root"] in ids and len(joints["joints"]) == 1
+    assert not list(run_dir.parent.glob(".*tmp*"))
+
+
+def test_existing_run_folder_is_refused_without_overwrite(scene_dir, run_dir, capsys):
+    before = (run_dir / "segments.json").stat().st_mtime_ns
+    assert cli.main(["--scene", str(scene_dir), "--out", str(run_dir), *QUICK]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--overwrite" in err[0]
+    assert (run_dir / "segments.json").stat().st_mtime_ns == before
+
+
+def test_interrupted_run_leaves_nothing(scene_dir, tmp_path, monkeypatch):
+    from torchseg.outputs import report
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(report, "write_report", interrupt)
+    out = tmp_path / "run"
+    assert cli.main(["--scene", str(scene_dir), "--out", str(out), *QUICK, *NO_PICTURES]) == 130
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_interrupted_overwrite_keeps_the_old_run(scene_dir, run_dir, tmp_path, monkeypatch):
+    from torchseg.outputs import report
+
+    monkeypatch.setattr(report, "write_report", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("disk full")))
+    copy = tmp_path / "old"
+    shutil.copytree(run_dir, copy)
+    with pytest.raises(RuntimeError):
+        cli.main(["--scene", str(scene_dir), "--out", str(copy), "--overwrite", *QUICK, *NO_PICTURES])
+    assert (copy / "segments.json").read_text() == (run_dir / "segments.json").read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old"]
+
+
+@pytest.mark.parametrize("breakage, expected", [
+    ("missing_image", "000003.png"),
+    ("bad_rotation", "calibration.json"),
+    ("unknown_camera", "observations.csv"),
+    ("no_scene", "scene.json"),
+])
+def test_bad_scenes_get_one_line(scene_dir, tmp_path, capsys, breakage, expected):
+    bad = tmp_path / "scene"
+    shutil.copytree(scene_dir, bad)
+    if breakage == "missing_image":
+        (bad / "silhouettes" / "cam02" / "000003.png").unlink()
+    elif breakage == "bad_rotation":
+        cal = json.loads((bad / "calibration.json").read_text())
+        cal["cameras"][1]["R"][0][0] = 2.0
+        (bad / "calibration.json").write_text(json.dumps(cal))
+    elif breakage == "unknown_camera":
+        with open(bad / "observations.csv", "a") as fh:
+            fh.write("0,cam99,p0,1.0,2.0\n")
+    else:
+        (bad / "scene.json").unlink()
+    out = tmp_path / "run"
+    assert cli.main(["--scene", str(bad), "--out", str(out), *QUICK]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expected in err[0], err
+    assert not out.exists()
+
+
+def test_bad_options_get_one_line(scene_dir, tmp_path, capsys):
+    assert cli.main(["--scene", str(scene_dir), "--out", str(tmp_path / "r"), "--set", "hull.voxels=3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown key 'voxels'" in err[0]
+    assert cli.main(["--scene", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r")]) == 2

@@ -1,0 +1,58 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from torchseg import config as config_module
+from torchseg.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_default_toml_is_the_dataclass_defaults():
+    loaded = config_module.load(ROOT / "configs" / "default.toml")
+    assert loaded == config_module.Config()
+    check = subprocess.run([sys.executable, str(ROOT / "tools" / "make_default_config.py"), "--check"],
+                           capture_output=True, text=True)
+    assert check.returncode == 0, check.stderr
+
+
+def test_overrides_and_partial_files(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text("[hull]\nvoxel_size = 0.02\n[segmentation]\nrefine_motions = 'always'\n")
+    cfg = config_module.load(f, ["hull.min_views=3", "motion.backend=eager", "device=cpu"])
+    assert cfg.hull.voxel_size == 0.02 and cfg.hull.min_views == 3
+    assert cfg.segmentation.refine_motions == "always"
+    assert cfg.clustering == config_module.Config().clustering
+    assert config_module.load(None, ["hull.voxel_size=1"]).hull.voxel_size == 1.0  # int -> float
+
+
+def test_round_trip_through_toml(tmp_path):
+    cfg = config_module.load(None, ["hull.voxel_size=0.015", "output.animation=false"])
+    f = tmp_path / "run.toml"
+    f.write_text(config_module.to_toml(cfg))
+    assert config_module.load(f) == cfg
+
+
+@pytest.mark.parametrize("override, message", [
+    ("hull.voxel_sise=0.02", "unknown key 'voxel_sise'"),
+    ("hul.voxel_size=0.02", "unknown section 'hul'"),
+    ("hull.voxel_size=-1", "voxel_size"),
+    ("hull.min_views=two", "expected int"),
+    ("segmentation.refine_motions=sometimes", "expected one of"),
+    ("device=tpu", "device"),
+    ("novalue", "section.key=value"),
+])
+def test_bad_settings_are_refused(override, message):
+    with pytest.raises(ConfigError, match=message):
+        config_module.load(None, [override])
+
+
+def test_bad_files_are_refused(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        config_module.load(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[hull\nvoxel_size = 1")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        config_module.load(bad)

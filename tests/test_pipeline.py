@@ -1,0 +1,77 @@
+"""End to end against the generator's ground truth (CI-sized scenes; README has the full-size figures)."""
+
+import pytest
+import torch
+
+from torchseg import pipeline
+from torchseg.config import Config, load
+from torchseg.evaluate import score_run
+from torchseg.synthetic import make_scene
+
+
+def _run(preset, **kw):
+    syn = make_scene(preset, "small", **kw)
+    config = load(None, [f"hull.voxel_size={syn.voxel_size}"])
+    result = pipeline.run(syn.scene, config)
+    return syn, result, score_run(result, syn.truth)
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return _run("arm")
+
+
+def test_arm_segments_and_motions(arm):
+    syn, result, acc = arm
+    assert len(result.segmentation.segment_ids) == 2
+    assert acc["mean_iou"] >= 0.95
+    assert acc["max_rotation_deg"] < 1.0 and acc["max_translation_mm"] < 5.0
+    assert acc["cluster_ari"] == 1.0
+    # 2 cm voxels over a 5 cm thick arm: the joint region is a larger share than at 1 cm (README: 4.8%)
+    assert acc["ambiguous_fraction"] <= 0.08
+
+
+def test_arm_ambiguous_region_shrinks(arm):
+    _, result, _ = arm
+    amb = [row["ambiguous_voxels"] for row in result.history]
+    assert all(b <= a for a, b in zip(amb, amb[1:]))
+    assert amb[4] < amb[0]  # after t5 versus after t1
+    assert result.history[0]["frame"] == 1 and len(result.history) == result.scene.frames - 1
+
+
+def test_arm_outputs_are_consistent(arm):
+    _, result, _ = arm
+    seg = result.segmentation
+    hull = result.hulls[result.scene.reference_frame]
+    assert torch.equal(seg.labels != -1, hull)
+    assert torch.equal(seg.resolved != -1, hull)
+    assert set(seg.resolved[hull].unique().tolist()) <= set(seg.segment_ids)
+    assert float(seg.confidence.min()) >= 0 and float(seg.confidence.max()) <= 1
+    claims = seg.membership.sum(0)
+    assert torch.equal(seg.labels == -2, claims >= 2)
+    assert seg.motions.batch_shape == (2, result.scene.frames)
+    kin = result.kinematics
+    assert len(kin.joints) == 1 and kin.joints[0].type == "hinge"
+    true = torch.tensor(arm[0].truth.joints[0]["center"], dtype=torch.float64)
+    assert (torch.tensor(kin.joints[0].center, dtype=torch.float64) - true).norm() < 0.01
+
+
+@pytest.mark.parametrize("preset, minimum", [("arm_hand", 0.92), ("chain", 0.92)])
+def test_presets_reach_their_iou(preset, minimum):
+    syn, result, acc = _run(preset)
+    assert acc["mean_iou"] >= minimum, acc
+    assert len(result.segmentation.segment_ids) == len(syn.truth.segment_names)
+
+
+def test_hidden_hand_is_found_as_a_segment_without_points():
+    syn, result, acc = _run("arm_hand", hidden_segments=("hand",))
+    hand = next(r for r in acc["segments"] if r["name"] == "hand")
+    assert hand["iou"] >= 0.8, acc
+    sid = hand["match"]
+    index = result.segmentation.segment_ids.index(sid)
+    assert result.segmentation.segment_points[index] == ()
+
+
+def test_pipeline_refuses_what_is_not_a_scene():
+    with pytest.raises(ValueError, match="Scene"):
+        pipeline.run("arm", Config())

@@ -104,7 +104,7 @@ class RenderConfig:
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     """world up direction (the synthetic scenes and most capture rigs use +z)"""
     edge_min_px: float = 7.0
-    """outline every voxel, so that the voxel size can be seen, when a voxel spans at least this many pixels"""
+    """outline every voxel (to show the voxel size) when a voxel spans at least this many pixels"""
     edge_colour: str = "#505050"
     """colour of the voxel outlines"""
     unassigned_opacity: float = 0.3
@@ -138,7 +138,7 @@ class AnimationConfig:
     floor_colour: str = "#eeeeee"
     """colour of the floor disc"""
     gif_colours: int = 200
-    """palette size of the GIF (at most 256), one palette shared by all frames so colours do not flicker"""
+    """GIF palette size (2..256), one palette for all frames so that colours do not flicker"""
     background: str = "#ffffff"
     """background colour"""
     font_size: int = 13
@@ -150,12 +150,9 @@ class OverlayConfig:
     """Segment labels projected onto each camera's reference silhouette (overlays/<camera>.png)."""
 
     footprint_scale: float = 0.8
-    """side of the square splatted per voxel, in projected voxel sizes (voxel_size * focal / depth); under 1
-    because the outline of projected cubes is the extreme over a whole line of sight and so stands out
-    of the silhouette"""
+    """splat side in projected voxel sizes (voxel_size * focal / depth); under 1 keeps the outline on the silhouette"""
     close_gaps: bool = True
-    """fill the one-pixel seams that the under-sized squares leave between neighbouring voxels (pixels
-    whose two opposite neighbours are labelled take the front-most of the two)"""
+    """fill the one-pixel seams that under-sized splats leave between neighbouring voxels"""
     max_footprint_px: int = 16
     """cap on the half side of a splat in pixels, bounding the memory of the splatting"""
     label_alpha: float = 0.85
@@ -393,10 +390,12 @@ def project_labels(
 
     labels: (X, Y, Z) int (FORMAT.md); every surface voxel (a label other than -1 with a
     face neighbour at -1 or off the grid: an enclosed voxel is never the front-most) is
-    splatted as a square of side ``footprint_scale * voxel_size * fx / depth`` pixels
-    around its projected centre; the front-most voxel wins each pixel; with ``close_gaps``
-    one-pixel seams between splats are filled. Pixels no voxel reaches get -1.
-    (H, W) = ``cameras.image_size``; on the labels' device.
+    splatted as a square of side ``footprint_scale * voxel_size * focal / depth`` pixels
+    around its projected centre; the front-most voxel wins each pixel. The default square
+    is under a voxel because the outline of projected cubes is the extreme over a whole
+    line of sight and so stands out of the silhouette by up to half a voxel; with
+    ``close_gaps`` the one-pixel seams this leaves between splats are filled. Pixels no
+    voxel reaches get -1. (H, W) = ``cameras.image_size``; on the labels' device.
     """
     config = config or OverlayConfig()
     _check_labels(labels, grid)

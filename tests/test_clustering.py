@@ -13,8 +13,10 @@ from torchseg.motion import axis_angle_to_matrix
 from torchseg.synthetic import make_scene
 from torchseg.triangulation import tracks_from_points3d, triangulate
 
+SEVENTY_DEGREES = math.radians(70)
 
-def hinge(F=8, max_angle=math.radians(70), noise=0.0, joint_point=False, seed=0, dtype=torch.float64):
+
+def hinge(F=8, max_angle=SEVENTY_DEGREES, noise=0.0, joint_point=False, seed=0, dtype=torch.float64):
     """Two rigid sets about a hinge at the origin (z axis): A still, B turning; true labels.
 
     With ``joint_point`` a B point sits 1 cm from the joint (the last point).
@@ -96,7 +98,7 @@ def test_pair_evidence_matches_a_loop_over_pairs():
     res = cluster_points(tracks, frames=order[1:], reference_frame=order[0], config=config)
     ref = numpy_ratios(X.numpy(), present.numpy(), sigma.numpy(), order, config)
     np.testing.assert_allclose(res.ratio.numpy(), ref, rtol=1e-10, equal_nan=True)
-    assert res.labels[0] == -1 and res.labels[5] == -1
+    assert res.labels[0] == -1 and res.labels[5] >= 0  # never seen; seen once, with others
     # every member pair of a cluster stays rigid; the evidence recomputed per frame agrees
     for s, members in enumerate(res.clusters):
         m = list(members)
@@ -110,6 +112,24 @@ def test_pair_evidence_matches_a_loop_over_pairs():
                 assert res.max_deviation[s, k].item() == pytest.approx(max(devs), abs=1e-12)
             else:
                 assert math.isnan(res.max_deviation[s, k].item())
+
+
+def test_late_and_fleeting_points():
+    X, truth = hinge(F=8, noise=0.0005, seed=7)
+    present = torch.ones(8, 12, dtype=torch.bool)
+    present[:3, 2] = False  # appears in frame 3
+    present[:, 9] = False
+    present[4, 9] = True  # seen in frame 4 only
+    tracks = tracks_from_points3d(torch.where(present[..., None], X, float("nan")), sigma=0.0005)
+    batch = cluster_points(tracks)
+    res = cluster_points(tracks, frames=[])
+    for f in range(1, 8):
+        res = update_clusters(res, tracks, f)
+        assert (res.labels[2] >= 0) == (f >= 3) and (res.labels[9] >= 0) == (f >= 4)
+    assert torch.equal(res.labels, batch.labels)
+    others = torch.tensor([i for i in range(12) if i != 9])
+    assert adjusted_rand_index(res.labels[others], truth[others]) == 1.0  # point 2 placed by its evidence
+    assert res.ambiguous[9]  # one common frame: rigid so far with everything
 
 
 def test_point_near_a_joint_does_not_merge_the_segments():
@@ -150,13 +170,11 @@ def test_clusters_stop_changing_once_separated():
 
 
 @pytest.mark.parametrize("refine_only", [False, True])
-def test_sequence_never_merges(refine_only):
-    syn = make_scene("chain", "small", noise_px=0.3, seed=1)
-    sc = syn.scene
-    tracks = triangulate(sc.cameras, sc.uv, sc.visible)
+def test_sequence_never_merges(preset_tracks, refine_only):
+    tracks, _ = preset_tracks("chain", noise_px=0.3, seed=1)
     config = ClusteringConfig(refine_only=refine_only)
     res = cluster_points(tracks, frames=[], config=config)
-    for f in range(1, sc.frames):
+    for f in range(1, tracks.frames):
         new = update_clusters(res, tracks, f, config)
         if refine_only:
             assert refines(res.labels, new.labels)
@@ -185,6 +203,8 @@ def test_deterministic_and_order_free():
     assert torch.equal(one_by_one.labels, a.labels)
     chunked = cluster_points(tracks, config=ClusteringConfig(chunk_bytes=1))
     assert torch.equal(chunked.labels, a.labels) and torch.allclose(chunked.ratio, a.ratio, equal_nan=True)
+    assert torch.allclose(chunked.max_deviation, a.max_deviation, equal_nan=True)
+    assert torch.allclose(chunked.max_ratio, a.max_ratio, equal_nan=True)
 
 
 @pytest.fixture(scope="module")
@@ -243,13 +263,16 @@ def test_bad_inputs_and_tiny_cases():
     tracks = tracks_from_points3d(X)
     with pytest.raises(ShapeError, match="tracks: expected torchseg.triangulation.Tracks"):
         cluster_points(X)
-    with pytest.raises(ShapeError, match=r"reference_frame: expected an integer in \[0, 3\), got 3"):
+    with pytest.raises(ShapeError, match=r"reference_frame: expected integers in \[0, 3\), got 3"):
         cluster_points(tracks, reference_frame=3)
     with pytest.raises(ShapeError, match=r"frames: expected integers in \[0, 3\), got 5"):
         cluster_points(tracks, frames=[1, 5])
     with pytest.raises(ShapeError, match="got 1 twice"):
         cluster_points(tracks, frames=[1, 1])
-    res = cluster_points(tracks, frames=[1])
+    res = cluster_points(tracks, frames=np.array([1]), reference_frame=np.int64(0))  # numpy integers are fine
+    assert res.frames == (0, 1)
+    with pytest.raises(ShapeError, match="frames: expected integers"):
+        cluster_points(tracks, frames=[1.5])
     with pytest.raises(ShapeError, match="got 1 twice"):
         update_clusters(res, tracks, 1)
     with pytest.raises(ShapeError, match="tracks: expected 12 points like the clusters, got 2"):
@@ -271,7 +294,8 @@ def test_bad_inputs_and_tiny_cases():
     assert empty.labels.shape == (0,) and empty.clusters == () and empty.max_deviation.shape == (0, 4)
     single = cluster_points(tracks_from_points3d(torch.zeros(4, 1, 3)))
     assert single.labels.tolist() == [-1] and single.clusters == ()
-    ref_only = cluster_points(tracks, frames=[])
-    assert (ref_only.labels == -1).all() and torch.isfinite(ref_only.anchor).sum() == 12 * 11
+    ref_only = cluster_points(tracks, frames=[])  # nothing compared yet: one cluster of everything
+    assert ref_only.clusters == (tuple(range(12)),) and torch.isfinite(ref_only.anchor).sum() == 12 * 11
+    assert torch.isnan(ref_only.ratio).all() and not ref_only.ambiguous.any()
     moved = ref_only.to("cpu")
     assert isinstance(moved, PointClusters) and moved.frames == (0,)

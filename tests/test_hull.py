@@ -134,6 +134,8 @@ def reference_scene():
     cams = awkward_rig(torch.float64)
     grid = VoxelGrid((-0.22, -0.17, -0.12), 0.05, (10, 8, 6))
     sil = torch.stack([blob_silhouettes(cams, seed=0, speckle=0.02), blob_silhouettes(cams, seed=1, speckle=0.3)])
+    sil[:, 2, 30:, :] = True  # padding beyond the 40x30 camera's image: must never be read
+    sil[:, 2, :, 40:] = True
     votes = [reference_votes(cams, s, grid) for s in sil]
     return cams, grid, sil, votes
 

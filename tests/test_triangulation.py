@@ -10,8 +10,8 @@ from torchseg.cameras import Cameras, look_at
 from torchseg.errors import ConfigError, ShapeError
 from torchseg.synthetic import make_scene
 from torchseg.triangulation import (
-    TriangulationConfig,
     Tracks,
+    TriangulationConfig,
     scene_tracks,
     tracks_from_points3d,
     triangulate,

@@ -25,6 +25,7 @@ from torchseg.grid import VoxelGrid
 from torchseg.hull import HullConfig, _carve_coarse_to_fine, carve, carve_dense
 from torchseg.synthetic import make_scene
 
+_LIBC = ctypes.CDLL("libc.so.6")  # glibc: the memory figures are Linux-only
 CAMERAS = [0, 1, 3, 4, 6, 7, 9, 10]  # 8 of the humanoid's 12: four per ring
 DISTORTION = (-0.12, 0.03, 0.0005, -0.0005, 0.0)
 
@@ -68,6 +69,7 @@ class PeakMemory:
             torch.cuda.reset_peak_memory_stats()
             self.start = torch.cuda.memory_allocated()
         else:
+            _LIBC.malloc_trim(0)  # release freed heap now, not in the middle of the call
             try:  # "5" resets VmHWM to the current resident set (Linux >= 4.0)
                 with open("/proc/self/clear_refs", "w") as f:
                     f.write("5")
@@ -91,10 +93,7 @@ def _status_kib(key: str) -> int:
 
 def _return_freed_memory() -> None:
     """Serve every allocation over 64 KiB by mmap so that freeing it lowers the resident set (glibc)."""
-    try:
-        ctypes.CDLL("libc.so.6").mallopt(-3, 1 << 16)  # M_MMAP_THRESHOLD; also stops glibc raising it
-    except OSError:
-        pass
+    _LIBC.mallopt(-3, 1 << 16)  # M_MMAP_THRESHOLD; setting it also stops glibc from raising it
 
 
 def timed(fn, device, clock):

@@ -45,7 +45,7 @@ def scene(C: int, P: int, device, seed: int = 0):
     uv = uv + 30.0 * wrong[..., None]
     visible = (z > 0) & cams.in_image(uv)
     visible &= (torch.rand(visible.shape, generator=g) < 0.8).to(device)
-    return cams, uv, visible
+    return cams, uv, visible, wrong & visible
 
 
 def numpy_dlt(K, R, t, uv, used):
@@ -75,6 +75,40 @@ def timed(fn, repeats: int, device) -> float:
     return best
 
 
+def bench(C: int, args, device, config: TriangulationConfig) -> None:
+    """Print the three rows for C cameras."""
+    cams, uv, visible, wrong = scene(C, args.points, device)
+    F, _, N, _ = uv.shape
+    pv_all = int(visible.sum())
+    tracks = triangulate(cams, uv, visible, config)  # warm-up, and a sanity figure below
+    t_batch = timed(lambda: triangulate(cams, uv, visible, config), args.repeats, device)
+
+    sample = [(f, n) for f in range(F) for n in range(N)][: args.loop_points]
+    pv_loop = sum(int(visible[f, :, n].sum()) for f, n in sample)
+
+    def loop():
+        for f, n in sample:  # the baseline: one point per call
+            triangulate(cams, uv[f : f + 1, :, n : n + 1], visible[f : f + 1, :, n : n + 1], config)
+
+    t_loop = timed(loop, args.repeats, device)
+    Kn, Rn, tn = (x.double().cpu().numpy() for x in (cams.K, cams.R, cams.t))
+    uvn = uv[0].double().cpu().numpy()[:, : args.loop_points]
+    usedn = visible[0].cpu().numpy()[:, : args.loop_points]
+    pv_np = int(usedn[:, usedn.sum(0) >= 2].sum())
+    t_np = timed(lambda: numpy_dlt(Kn, Rn, tn, uvn, usedn[:, usedn.sum(0) >= 2]), args.repeats, device)
+
+    base = pv_loop / t_loop
+    for name, pts, pv, t in (
+        ("per-point loop (baseline)", len(sample), pv_loop, t_loop),
+        ("numpy DLT per point", int((usedn.sum(0) >= 2).sum()), pv_np, t_np),
+        ("batched triangulate", F * N, pv_all, t_batch),
+    ):
+        rate = pv / t
+        print(f"{C:>3} {pts:>7} {name:<28} {t:>9.4f} {rate:>14.0f} {rate / base:>8.1f}")
+    print(f"    present {tracks.present.float().mean():.3f}; wrong clicks in visible views {int(wrong.sum())}, "
+          f"dropped {int(tracks.dropped.sum())}, of them wrong {int((tracks.dropped & wrong).sum())}")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cameras", type=int, nargs="+", default=[8, 16])
@@ -91,37 +125,7 @@ def main(argv=None) -> None:
     print(f"device {device}, torch threads {torch.get_num_threads()}, best of {args.repeats}")
     print(f"{'C':>3} {'points':>7} {'method':<28} {'seconds':>9} {'point-views/s':>14} {'ratio':>8}")
     for C in args.cameras:
-        cams, uv, visible = scene(C, args.points, device)
-        F, _, N, _ = uv.shape
-        pv_all = int(visible.sum())
-        tracks = triangulate(cams, uv, visible, config)  # warm-up, and a sanity figure below
-        t_batch = timed(lambda: triangulate(cams, uv, visible, config), args.repeats, device)
-
-        sample = [(f, n) for f in range(F) for n in range(N)][: args.loop_points]
-        pv_loop = sum(int(visible[f, :, n].sum()) for f, n in sample)
-
-        def loop():
-            for f, n in sample:  # the baseline: one point per call
-                triangulate(cams, uv[f : f + 1, :, n : n + 1], visible[f : f + 1, :, n : n + 1], config)
-
-        t_loop = timed(loop, args.repeats, device)
-        Kn, Rn, tn = (x.double().cpu().numpy() for x in (cams.K, cams.R, cams.t))
-        uvn = uv[0].double().cpu().numpy()[:, : args.loop_points]
-        usedn = visible[0].cpu().numpy()[:, : args.loop_points]
-        pv_np = int(usedn[:, usedn.sum(0) >= 2].sum())
-        t_np = timed(lambda: numpy_dlt(Kn, Rn, tn, uvn, usedn[:, usedn.sum(0) >= 2]), args.repeats, device)
-
-        base = pv_loop / t_loop
-        for name, pts, pv, t in (
-            ("per-point loop (baseline)", len(sample), pv_loop, t_loop),
-            ("numpy DLT per point", int((usedn.sum(0) >= 2).sum()), pv_np, t_np),
-            ("batched triangulate", F * N, pv_all, t_batch),
-        ):
-            rate = pv / t
-            print(f"{C:>3} {pts:>7} {name:<28} {t:>9.4f} {rate:>14.0f} {rate / base:>8.1f}")
-        print(f"    present {tracks.present.float().mean():.3f}, dropped views {int(tracks.dropped.sum())}, "
-              f"wrong clicks planted ~{int(0.01 * uv.shape[0] * C * N)}")
-
+        bench(C, args, device, config)
 
 if __name__ == "__main__":
     main()

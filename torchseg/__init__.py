@@ -6,6 +6,7 @@ from .grid import Volume, VoxelGrid
 from .labelling import LabellingConfig, component_sizes, components_touching, connected_components
 from .motion import RigidMotion, kabsch
 from .scene import Scene
+from .scoring import score_rigid_motions
 
 __version__ = "0.1.0"
 
@@ -13,4 +14,5 @@ __all__ = [
     "Cameras", "ConfigError", "RigidMotion", "Scene", "SceneError", "ShapeError", "TorchsegError",
     "Volume", "VoxelGrid", "kabsch",
     "LabellingConfig", "component_sizes", "components_touching", "connected_components",
+    "score_rigid_motions",
 ]

@@ -11,35 +11,38 @@ where s is ``Tracks.sigma``, the per-point 3-D standard deviation that triangula
 derives from the measured reprojection residuals and the camera geometry (its worst
 direction, so the sum bounds the variance of the distance change). A pair's *ratio* is
 the largest of these quotients so far; the pair is rigid (compatible) while it is <= 1.
-Pairs never compared (never present together in two folded frames) have no evidence:
-they neither join nor block a merge.
+A pair present together but not compared yet (one common frame) counts as rigid so far
+(ratio 0: no evidence against it); a pair never present together has no evidence at all
+and neither joins nor blocks a merge.
 
-Clusters. A cluster is a set of *mutually* rigid points (every compared pair inside it
-has ratio <= 1). The partition is built by complete linkage on the ratios, cut at 1:
-the two groups whose worst pair is the most rigid merge first, and only while that
-worst pair stays rigid. Unlike single linkage, a point near a joint, rigid with both
-segments, cannot chain them together; and because the tightest pairs merge first, an
-ambiguous point joins the points it moves with most closely. Ties go to the lowest
-point index, so the result is deterministic.
+Clusters. A cluster is a set of *mutually* rigid points (every pair inside it that was
+present together has ratio <= 1). The partition is built by complete linkage on the
+ratios, cut at 1: the two groups whose worst pair is the most rigid merge first, and
+only while that worst pair stays rigid. Unlike single linkage, a point near a joint,
+rigid with both segments, cannot chain them together; and because the tightest pairs
+merge first, such a point joins the points it moves with most closely (it is flagged
+``ambiguous``). Ties go to the lowest point index, so the result is deterministic.
 
-Sequence. Frames are folded one at a time and evidence only accumulates: a pair found
-non-rigid stays non-rigid, so two points once separated by evidence never share a
-cluster again, and no two clusters ever merge back (any two clusters hold a non-rigid
-pair: complete linkage stops only there). The partition is recomputed from all the
-evidence whenever a frame brings a decision (a pair newly non-rigid, or points compared
-for the first time) and kept unchanged otherwise, so it stops changing once the motion
-has separated the segments. While evidence is partial a point rigid with two groups may
-move between them; ``refine_only=True`` instead only ever splits the clusters it has
-(each frame re-partitions just the clusters that hold a non-rigid pair; new points
-join with the existing clusters held fixed): a strict refinement sequence, but it
-commits such ambiguous points early and, under pixel noise, keeps those mistakes.
-Points never compared with another have label -1.
+Sequence. The reference frame alone gives one cluster of all points present in it;
+every later frame can only add evidence, and a pair found non-rigid stays non-rigid, so
+two points once separated never share a cluster again and two clusters never merge
+back (between any two clusters complete linkage left a non-rigid pair, or no pair ever
+seen together). The partition is recomputed from all the evidence whenever a frame
+brings a decision (a pair newly non-rigid, points present together or compared for the
+first time) and kept unchanged otherwise, so it stops changing once the motion has
+separated the segments. While evidence is partial, a point rigid with two groups may
+move between them. ``refine_only=True`` instead only ever splits the clusters it has
+(each frame re-partitions just the clusters holding a non-rigid pair; new points join
+with the existing clusters held fixed): a strict refinement sequence, but it commits
+ambiguous points early and, under pixel noise, keeps those mistakes (see the tests).
+Points never present together with another point in a folded frame have label -1.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import operator
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
 import torch
@@ -74,7 +77,7 @@ class ClusteringConfig:
 class PointClusters:
     """Rigidity clusters of N points after folding k frames (``frames[0]`` is the reference).
 
-    - ``labels`` (N,) long: cluster index, -1 for a point not yet compared with another.
+    - ``labels`` (N,) long: cluster index, -1 for a point never present with another.
     - ``ambiguous`` (N,) bool: points also rigid with every compared member of another
       cluster (near a joint, or seen too little): the evidence does not decide, the label
       is the closer fit.
@@ -137,8 +140,7 @@ def cluster_points(
     config = config or ClusteringConfig()
     _check_tracks(tracks)
     F, N = tracks.frames, tracks.num_points
-    if not (isinstance(reference_frame, int) and 0 <= reference_frame < F):
-        raise ShapeError(f"reference_frame: expected an integer in [0, {F}), got {reference_frame}")
+    reference_frame = _frame("reference_frame", reference_frame, F)
     if frames is None:
         frames = [f for f in range(F) if f != reference_frame]
     dev, dt = tracks.device, tracks.points.dtype
@@ -171,11 +173,9 @@ def update_clusters(
     F, N = tracks.frames, tracks.num_points
     if clusters.num_points != N:
         raise ShapeError(f"tracks: expected {clusters.num_points} points like the clusters, got {N}")
-    frames = [frames] if isinstance(frames, int) else list(frames)
+    frames = [_frame("frames", f, F) for f in (frames if isinstance(frames, Iterable) else [frames])]
     seen = set(clusters.frames)
     for f in frames:
-        if not (isinstance(f, int) and 0 <= f < F):
-            raise ShapeError(f"frames: expected integers in [0, {F}), got {f!r}")
         if f in seen:
             raise ShapeError(f"frames: expected frames not folded yet, got {f} twice (folded: {clusters.frames})")
         seen.add(f)
@@ -185,16 +185,18 @@ def update_clusters(
                                  for k in ("anchor", "anchor_var", "ratio"))
 
     per_frame = max(1, config.chunk_bytes // max(1, 16 * N * N * tracks.points.element_size()))
+    link = _link(ratio, torch.isfinite(anchor))
     for s in range(0, len(frames), per_frame):
         chunk = frames[s : s + per_frame]
-        anchor, anchor_var, ratios = _fold(tracks, chunk, anchor, anchor_var, ratio, config)
+        anchor, anchor_var, ratios, together = _fold(tracks, chunk, anchor, anchor_var, ratio, config)
         for t in range(len(chunk)):  # the partition follows the evidence frame by frame
-            before, ratio = ratio, ratios[t]
+            before, ratio = (ratio, link), ratios[t]
+            link = _link(ratio, together[t])
             if config.refine_only:
-                labels = _enter(_split(labels, ratio), ratio)
-            elif _decides(before, ratio):
-                labels = _regroup(ratio)
-        del ratios
+                labels = _enter(_split(labels, link), link)
+            elif _decides(*before, ratio, link):
+                labels = _regroup(link)
+        del ratios, together
 
     groups, labels = _canonical(labels)
     prev = clusters.labels.to(dev)
@@ -214,15 +216,16 @@ def update_clusters(
         max_dev[dst, :k0] = clusters.max_deviation.to(dev, max_dev.dtype)[src]
         max_ratio[dst, :k0] = clusters.max_ratio.to(dev, max_dev.dtype)[src]
         present[dst, :k0] = clusters.members_present.to(dev)[src]
-    for rows, cols in ((kept, range(len(clusters.frames), k)), (fresh, range(k))):
-        if rows and len(cols):
-            ev = _evidence(tracks, [all_frames[c] for c in cols], [groups[s] for s in rows],
-                           anchor, anchor_var, config)
+    for rows, cols in ((kept, list(range(len(clusters.frames), k))), (fresh, list(range(k)))):
+        for s in range(0, len(cols) if rows else 0, per_frame):
+            part = cols[s : s + per_frame]
+            ev = _evidence(tracks, [all_frames[c] for c in part], [groups[g] for g in rows], anchor, anchor_var,
+                           config)
             r = torch.tensor(rows, device=dev)[:, None]
-            c = torch.tensor(list(cols), device=dev)[None, :]
+            c = torch.tensor(part, device=dev)[None, :]
             max_dev[r, c], max_ratio[r, c], present[r, c] = ev
     return PointClusters(
-        labels=labels, ambiguous=_ambiguous(ratio, labels) & (labels >= 0), clusters=groups, parents=parents,
+        labels=labels, ambiguous=_ambiguous(link, labels) & (labels >= 0), clusters=groups, parents=parents,
         frames=all_frames, max_deviation=max_dev,
         max_ratio=max_ratio, members_present=present, anchor=anchor, anchor_var=anchor_var, ratio=ratio,
         point_ids=tracks.point_ids,
@@ -230,6 +233,16 @@ def update_clusters(
 
 
 # internals ---------------------------------------------------------------------------
+def _frame(name: str, f, F: int) -> int:
+    try:
+        i = operator.index(f)
+    except TypeError:
+        i = None
+    if i is None or not 0 <= i < F:
+        raise ShapeError(f"{name}: expected integers in [0, {F}), got {f!r}")
+    return i
+
+
 def _check_tracks(tracks: Tracks) -> None:
     if not isinstance(tracks, Tracks):
         raise ShapeError(f"tracks: expected torchseg.triangulation.Tracks, got {type(tracks).__name__}")
@@ -247,7 +260,11 @@ def _pair_distances(X: torch.Tensor) -> torch.Tensor:
 
 
 def _fold(tracks: Tracks, frames: list[int], anchor, anchor_var, ratio, config: ClusteringConfig):
-    """Fold frames (m,) into the pair state; returns anchor, anchor_var and the ratio (m, N, N) after each."""
+    """Fold frames (m,) into the pair state.
+
+    Returns the new anchor and anchor_var (N, N), and after each frame the ratio (m, N, N)
+    and whether each pair has been present together (m, N, N).
+    """
     idx = torch.tensor(frames, device=tracks.device)
     pres = tracks.present[idx]  # (m, N)
     X = torch.where(pres[..., None], tracks.points[idx], 0.0)
@@ -261,13 +278,14 @@ def _fold(tracks: Tracks, frames: list[int], anchor, anchor_var, ratio, config: 
     new = ~had & both.any(0)
     anchor = torch.where(new, D.gather(0, first[None]).squeeze(0), anchor)
     anchor_var = torch.where(new, S.gather(0, first[None]).squeeze(0), anchor_var)
-    after = torch.arange(len(frames), device=tracks.device)[:, None, None] > first
-    compared = both & (had | after)
+    step = torch.arange(len(frames), device=tracks.device)[:, None, None]
+    compared = both & (had | (step > first))
     threshold = (config.threshold_sigmas * (S + anchor_var).sqrt()).clamp_min(config.floor_m)
     q = torch.where(compared, (D - anchor).abs() / threshold, float("-inf"))
     q = torch.cummax(q, 0).values
     q = torch.maximum(q, torch.nan_to_num(ratio, nan=float("-inf")))
-    return anchor, anchor_var, torch.where(torch.isinf(q), float("nan"), q)
+    together = had | (new & (step >= first))  # (m, N, N) anchored by each frame
+    return anchor, anchor_var, torch.where(torch.isinf(q), float("nan"), q), together
 
 
 def _linkage(ratio: torch.Tensor, node: torch.Tensor | None = None, fixed: torch.Tensor | None = None):
@@ -326,18 +344,25 @@ def _linkage(ratio: torch.Tensor, node: torch.Tensor | None = None, fixed: torch
     return group[node]
 
 
-def _decides(before: torch.Tensor, after: torch.Tensor) -> bool:
-    """Whether ratios (N, N) ``after`` hold a new non-rigid pair or newly compared points."""
-    compared = torch.isfinite(before).any(1) != torch.isfinite(after).any(1)
-    return bool(compared.any() or ((after > 1) != (before > 1)).any())
+def _link(ratio: torch.Tensor, together: torch.Tensor) -> torch.Tensor:
+    """The ratios (N, N) the partition uses: 0 for pairs present together but not compared yet
+    (no deviation seen: rigid so far), NaN for pairs never present together (no evidence)."""
+    return torch.where(torch.isfinite(ratio), ratio, torch.where(together, 0.0, float("nan")))
 
 
-def _regroup(ratio: torch.Tensor) -> torch.Tensor:
-    """Labels (N,) of the complete-linkage partition of all compared points, -1 for the others."""
-    items = torch.isfinite(ratio).any(1).nonzero().squeeze(1)
-    labels = torch.full((ratio.shape[0],), -1, dtype=torch.long, device=ratio.device)
+def _decides(ratio_before, link_before, ratio, link) -> bool:
+    """Whether a frame brought a decision: new pairs together, first comparisons, new non-rigid pairs."""
+    together = torch.isfinite(link_before) != torch.isfinite(link)
+    compared = torch.isfinite(ratio_before).any(1) != torch.isfinite(ratio).any(1)
+    return bool(together.any() or compared.any() or ((ratio > 1) != (ratio_before > 1)).any())
+
+
+def _regroup(link: torch.Tensor) -> torch.Tensor:
+    """Labels (N,) of the complete-linkage partition of the points ever present with another, else -1."""
+    items = torch.isfinite(link).any(1).nonzero().squeeze(1)
+    labels = torch.full((link.shape[0],), -1, dtype=torch.long, device=link.device)
     if items.numel():
-        labels[items] = _linkage(ratio[items][:, items])
+        labels[items] = _linkage(link[items][:, items])
     return labels
 
 
@@ -365,13 +390,12 @@ def _split(labels: torch.Tensor, ratio: torch.Tensor) -> torch.Tensor:
 
 
 def _enter(labels: torch.Tensor, ratio: torch.Tensor) -> torch.Tensor:
-    """Let points with label -1 that now have a comparison join clusters or form new ones."""
+    """Let points with label -1 now present with another join clusters or form new ones."""
     entering = (labels < 0) & torch.isfinite(ratio).any(1)
     if not bool(entering.any()):
         return labels
-    _, old = labels.unique(return_inverse=True)  # 0 is -1 where any point is unlabelled
-    has_free = bool((labels < 0).any())
-    old = old - int(has_free)  # existing clusters 0..G0-1, unlabelled -1
+    _, old = labels.unique(return_inverse=True)
+    old = old - 1  # label -1 comes first: existing clusters 0..G0-1, unlabelled -1
     G0 = int(old.max()) + 1 if old.numel() else 0
     items = ((labels >= 0) | entering).nonzero().squeeze(1)
     E = int(entering.sum())
@@ -391,7 +415,7 @@ def _canonical(labels: torch.Tensor):
     lab = labels[order].tolist()
     idx = order.tolist()
     groups: dict[int, list[int]] = {}
-    for l, i in zip(lab, idx):  # N python ints: the output tuples themselves
+    for l, i in zip(lab, idx, strict=True):  # N python ints: the output tuples themselves
         if l >= 0:
             groups.setdefault(l, []).append(i)
     clusters = sorted(tuple(sorted(g)) for g in groups.values())

@@ -131,3 +131,19 @@ def score_run(result, truth) -> dict:
     out["cluster_ari"] = (adjusted_rand_index(point_label[clustered], truth.point_segment[clustered])
                           if int(clustered.sum()) > 1 else 1.0)
     return out
+
+
+def accuracy_table(scores: dict) -> dict:
+    """``score_run`` scores flattened for the report: {measure: number or {segment: number}}."""
+    rows = scores["segments"]
+    out = {
+        "mean IoU (resolved)": scores["mean_iou"],
+        "mean IoU (exclusive labels)": scores["mean_iou_labels"],
+        "ambiguous fraction of the hull": scores["ambiguous_fraction"],
+        "point clusters ARI": scores["cluster_ari"],
+        "IoU per segment": {r["name"]: r["iou"] for r in rows},
+    }
+    if "max_rotation_deg" in scores:
+        out["max rotation error (deg)"] = {r["name"]: r["rotation_deg"] for r in rows}
+        out["max translation error (mm)"] = {r["name"]: r["translation_mm"] for r in rows}
+    return out

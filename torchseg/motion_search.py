@@ -8,13 +8,22 @@ By the number of the cluster's points present in frame k:
   (super-Fibonacci) when the local best is poor, then a shrinking stencil;
 - 0: a 6-DoF search around the initial guess (e.g. a neighbouring segment's motion).
 
-Every candidate set is scored at once by ``score_rigid_motions``: the fraction of the
-region's reference-frame voxels that the motion carries into the frame-k hull. Coarse
-stages use ``config.score_mode`` (nearest), stencil stages ``config.fine_mode``
-(trilinear, smooth below the voxel size). Candidates are listed nearest to the initial
-guess first, so ties (plateaus of the overlap) keep the guess. ``refine_motion`` polishes
-any motion against a segment's whole voxel set; ``track_motions`` runs frame after frame,
-each frame started from the previous one.
+Every candidate set is scored at once by the scorer of ``score_rigid_motions``. What is
+scored is a *band*: the region's reference-frame voxels, which should land inside the
+frame-k hull, and, given the reference hull, the empty voxels just around the region,
+which should land outside it (voxels of the hull outside the region belong to other
+segments and are left out). The score is the agreement ``1 - mean (s - v)^2`` of the
+sampled hull s with those values v. Coarse stages use ``config.score_mode`` (nearest) on
+the hull as given; fine stages ``config.fine_mode`` (trilinear) on hulls blurred by
+``config.fine_blur_voxels``, smooth below the voxel size. Candidates are listed nearest the
+initial guess first, so ties (plateaus of the score) keep the guess; the best few distinct
+coarse candidates are refined. ``refine_motion`` polishes a motion against a segment's
+whole voxel set; ``track_motions`` runs frame after frame, each started from the one before.
+
+Accuracy is bounded by the hull, not the search: on hulls sampled at voxel centres the
+best score sits up to a few degrees off the truth for thin segments a few voxels across
+(the reference hull's aliasing is fixed, so the bias repeats over frames); on
+anti-aliased (fractional) hulls the same searches reach about 0.1 degree.
 """
 
 from __future__ import annotations
@@ -48,7 +57,7 @@ class MotionSearchConfig:
     fine_blur_voxels: float = 0.5
     """Gaussian blur (voxels) of target and reference hull for the fine score; 0: none."""
     backend: str = "eager"
-    """Nearest-score kernel: "eager", or "compiled" (torch.compile: ~5x faster, 10-30 s once per process)."""
+    """Nearest-score kernel: "eager", or "compiled" (torch.compile: 3-5x faster, 5-30 s once per process)."""
     chunk_bytes: int = DEFAULT_CHUNK_BYTES
     """Memory budget of one chunk of scoring intermediates, in bytes."""
     block_evaluations: int = DEFAULT_BLOCK_EVALUATIONS
@@ -57,7 +66,7 @@ class MotionSearchConfig:
     """Voxels of empty space around the region (given a reference hull) scored as "should stay empty"."""
     shell_weight: float = 1.0
     """Weight of each shell point relative to a region point."""
-    coarse_max_points: int = 4096
+    coarse_max_points: int = 2048
     """Region points used by the coarse stages (an even subsample of larger regions)."""
     inlier_distance: float = 0.02
     """Metres: a point farther than this from where the motion of the others puts it is an outlier."""
@@ -89,7 +98,9 @@ class MotionSearchConfig:
     """Stencils halve their rotation step until it is below this."""
     final_translation_step: float = 0.05
     """Stencils halve their translation step (voxels) until it is below this."""
-    stencil_iterations: int = 8
+    refine_starts: int = 3
+    """The best this many distinct coarse candidates (2 and 1 points) are refined; the best refined wins."""
+    stencil_iterations: int = 12
     """Most moves of a stencil at one step size before the step is halved."""
 
     def __post_init__(self):
@@ -99,8 +110,9 @@ class MotionSearchConfig:
         if self.backend not in BACKENDS:
             raise ConfigError(f"motion.backend: expected one of {list(BACKENDS)}, got {self.backend!r}")
         positive = ("region_radius", "inlier_distance", "degenerate_distance", "axis_coarse_step_deg",
-                    "axis_fine_step_deg", "axis_fine_span_deg", "local_step_deg", "translation_step", "refine_rotation_step_deg",
-                    "refine_translation_step", "final_rotation_step_deg", "final_translation_step")
+                    "axis_fine_step_deg", "axis_fine_span_deg", "local_step_deg", "translation_step",
+                    "refine_rotation_step_deg", "refine_translation_step", "final_rotation_step_deg",
+                    "final_translation_step")
         for name in positive:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value > 0 and math.isfinite(value)):
@@ -109,7 +121,8 @@ class MotionSearchConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value >= 0 and math.isfinite(value)):
                 raise ConfigError(f"motion.{name}: expected a number >= 0, got {value!r}")
-        for name in ("chunk_bytes", "block_evaluations", "coarse_max_points", "so3_grid_size", "stencil_iterations"):
+        for name in ("chunk_bytes", "block_evaluations", "coarse_max_points", "so3_grid_size", "refine_starts",
+                     "stencil_iterations"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"motion.{name}: expected an integer >= 1, got {value!r}")
@@ -174,7 +187,7 @@ def refine_motion(
 
     region (V, 3) reference-frame voxel centres of the segment; target (X, Y, Z) bool (or
     float) frame-k hull on ``grid``; weights (V,) or None; ref_hull (X, Y, Z) or None as in
-    ``estimate_motion``. Without points: a 3^6 stencil of rotations (about the moved
+    ``estimate_motion``. Without points: a pattern search over rotations (about the moved
     centroid) and translations, ``config.fine_mode`` score, steps halved from
     ``refine_*_step`` to ``final_*_step``. With the cluster's points ref_points, cur_points
     (P, 3) (NaN rows missing) the refinement keeps them in place, since a volume alone
@@ -338,14 +351,15 @@ def search_axis(ref: torch.Tensor, cur: torch.Tensor, scorer: _Scorer, init: Rig
         R = axis_angle_to_matrix(theta[:, None] * u_cur) @ R0  # (K, 3, 3)
         return RigidMotion(R, mid_cur - R @ mid)
 
-    best = torch.zeros((), device=scorer.device, dtype=scorer.dtype)
+    starts = torch.zeros(1, device=scorer.device, dtype=scorer.dtype)
     if coarse:
         step = math.radians(config.axis_coarse_step_deg)
         theta = _signed_range(int(math.ceil(math.pi / step)), step, scorer)  # full circle, nearest the guess first
-        best = theta[int(scorer.coarse(motions(theta)).argmax())]
+        scores = scorer.coarse(motions(theta))
+        starts = theta[_distinct_best(scores, theta[:, None], 2 * step, config.refine_starts)]
     fine = math.radians(config.axis_fine_step_deg)
     m = int(math.ceil(math.radians(config.axis_fine_span_deg) / fine))
-    theta = best + _signed_range(m, fine, scorer)
+    theta = (starts[:, None] + _signed_range(m, fine, scorer)).reshape(-1)  # every start's fine range
     best = theta[int(scorer.fine(motions(theta)).argmax())]
     return motions(best.reshape(1))[0]
 
@@ -365,7 +379,6 @@ def search_point(ref: torch.Tensor, cur: torch.Tensor, scorer: _Scorer, init: Ri
     candidates = axis_angle_to_matrix(omega) @ init.R
     scores = scorer.coarse(about(candidates))
     best = int(scores.argmax())
-    R = candidates[best]
     on_rim = float(omega[best].norm()) > math.radians(config.local_radius_deg) - step
     if float(scores[best]) < config.fallback_score or on_rim:
         grid = _so3_grid(config.so3_grid_size, scorer)
@@ -374,11 +387,12 @@ def search_point(ref: torch.Tensor, cur: torch.Tensor, scorer: _Scorer, init: Ri
         if float(global_scores[g]) > float(scores[best]):
             # search the grid cell of the global best as finely as the local grid
             spacing = (8 * math.pi**2 / config.so3_grid_size) ** (1 / 3)
-            local = axis_angle_to_matrix(_ball(spacing, step, scorer)) @ grid[g]
-            local_scores = scorer.coarse(about(local))
-            R = local[int(local_scores.argmax())]
-    R = _stencil_rotation(scorer, R, about, step / 2, config)
-    return about(R[None])[0]
+            omega = _ball(spacing, step, scorer)
+            candidates = axis_angle_to_matrix(omega) @ grid[g]
+            scores = scorer.coarse(about(candidates))
+    starts = candidates[_distinct_best(scores, omega, 2 * step, config.refine_starts)]
+    refined = torch.stack([_stencil_rotation(scorer, R, about, step / 2, config) for R in starts])
+    return about(refined[int(scorer.fine(about(refined)).argmax())][None])[0]
 
 
 def search_free(scorer: _Scorer, init: RigidMotion, config: MotionSearchConfig) -> RigidMotion:
@@ -419,8 +433,23 @@ def _solve_many_points(ref, cur, scorer, inits, config) -> RigidMotion:
 # stencils ------------------------------------------------------------------------------
 
 
+def _distinct_best(scores: torch.Tensor, params: torch.Tensor, separation: float, count: int) -> torch.Tensor:
+    """Indices of up to ``count`` best candidates whose params (K, d) are ``separation`` apart, best first."""
+    order = torch.argsort(scores, descending=True, stable=True)
+    top = order[: count * 16]  # distinct peaks are found among the best few
+    p = params[top]
+    far = torch.cdist(p, p) >= separation  # (M, M)
+    chosen = [0]
+    for _ in range(count - 1):  # count ~ 3 starts
+        ok = far[chosen].all(0)
+        if not bool(ok.any()):
+            break
+        chosen.append(int(ok.nonzero()[0]))
+    return top[chosen]
+
+
 def _stencil_rotation(scorer, R, motions, step, config) -> torch.Tensor:
-    """Coordinate stencil over rotations E @ R (3^3 offsets), steps halved to the final step."""
+    """Stencil over rotations E @ R (all 3^3 offsets about the axes), steps halved to the final step."""
     offsets = _stencil(3, scorer)  # (27, 3), the centre first
     final = math.radians(config.final_rotation_step_deg)
     while True:
@@ -436,8 +465,13 @@ def _stencil_rotation(scorer, R, motions, step, config) -> torch.Tensor:
 
 
 def _stencil_free(scorer, motion: RigidMotion, rot_step: float, trans_step: float, config) -> RigidMotion:
-    """6-D stencil: rotations about the moved centroid and translations, 3^6 offsets, halving steps."""
-    offsets = _stencil(6, scorer)  # (729, 6), the centre first
+    """6-D pattern search: rotations about the moved centroid and translations, halving steps.
+
+    A star of 13 offsets (the centre and one step either way along each axis) rather than
+    all 3^6 = 729: one move per iteration, but 56 times fewer (trilinear) evaluations.
+    """
+    eye = torch.eye(6, device=scorer.device, dtype=scorer.dtype)
+    offsets = torch.cat([torch.zeros(1, 6, device=scorer.device, dtype=scorer.dtype), eye, -eye])  # (13, 6)
     final_rot = math.radians(config.final_rotation_step_deg)
     final_trans = config.final_translation_step * scorer.voxel_size
     while True:

@@ -23,8 +23,8 @@ Internally a candidate becomes a 3 x 4 affine map from the region's centred poin
 in voxel units, to (padded) voxel indices; the target is flattened once so that a
 candidate-point evaluation costs 9 multiply-adds, a clamp and one gather. ``backend="eager"``
 runs this as a chain of tensor ops in cache-sized blocks; ``backend="compiled"`` fuses it
-into one kernel with ``torch.compile`` (about 5x faster on CPU, one compile of 10-30 s per
-process and dtype, eager fallback with a warning if compiling fails).
+into one kernel with ``torch.compile`` (3-5x faster on CPU; one compile of 5-30 s per process,
+dtype and score kind (overlap or agreement); eager fallback with a warning if compiling fails).
 """
 
 from __future__ import annotations
@@ -191,7 +191,6 @@ class ScoredRegion:
         self.target = target
         self.count = V
         total = w.sum()
-        self.weight_total = total
         self.centroid = p.mean(0) if V else torch.zeros(3, device=device, dtype=dtype)
         d = ((p - self.centroid) / target.voxel_size).T.contiguous()  # (3, V) voxel units
         self.homogeneous = torch.cat([d, torch.ones(1, V, device=device, dtype=dtype)])  # (4, V)
@@ -213,7 +212,8 @@ class ScoredRegion:
         if backend not in BACKENDS:
             raise ConfigError(f"backend: expected one of {BACKENDS}, got {backend!r}")
         if int(chunk_bytes) < 1 or int(block_evaluations) < 1:
-            raise ConfigError(f"chunk_bytes and block_evaluations: expected >= 1, got {chunk_bytes}, {block_evaluations}")
+            raise ConfigError(f"chunk_bytes and block_evaluations: expected >= 1, "
+                              f"got {chunk_bytes}, {block_evaluations}")
         check_finite("R", R)
         check_finite("t", t)
         tg = self.target

@@ -194,6 +194,7 @@ def fold_frame(state: SegmentationState, frame: int, hull: torch.Tensor, cluster
     for seg in state.segments:
         _estimate(state, seg, frame, config, motion_config)
     _update_masks(state, config)
+    _prune_pointless(state, config)
     _discover_segments(state, config, motion_config)
     return state
 
@@ -452,6 +453,28 @@ def _connected_to(state, keep: torch.Tensor, seeds: torch.Tensor, config) -> tor
     return chosen[labels]
 
 
+def _prune_pointless(state, config) -> None:
+    """Drop segments without points whose own voxels fell below the size that created them.
+
+    Such a segment came from volume that other segments' early, still-merged motions could
+    not claim; once their clusters split, the real segments claim it back.
+    """
+    minimum = _new_segment_minimum(state, config)
+    own = state.masks & (state.claims == 1)
+    keep = [s for s, seg in enumerate(state.segments) if seg.points or int(own[s].sum()) >= minimum / 2]
+    if len(keep) == len(state.segments):
+        return
+    state.segments = [state.segments[s] for s in keep]
+    state.masks = state.masks[keep]
+    _update_masks(state, config)
+
+
+def _new_segment_minimum(state, config) -> float:
+    """Voxels an unclaimed region needs to become a segment."""
+    return max(config.new_segment_volume / state.grid.voxel_size**3,
+               config.new_segment_fraction * state.hull_index.shape[0])
+
+
 def _discover_segments(state, config, motion_config) -> None:
     """Turn large unclaimed connected regions into segments without points."""
     if state.created >= config.max_new_segments or not state.segments:
@@ -462,8 +485,7 @@ def _discover_segments(state, config, motion_config) -> None:
     labels, n = _components(state, unclaimed, config.connectivity)
     sizes = torch.bincount(labels, minlength=n + 1)
     sizes[0] = 0
-    minimum = max(config.new_segment_volume / state.grid.voxel_size**3,
-                  config.new_segment_fraction * state.hull_index.shape[0])
+    minimum = _new_segment_minimum(state, config)
     big = [int(i) for i in (sizes >= minimum).nonzero().squeeze(1)]
     big.sort(key=lambda i: -int(sizes[i]))
     for comp in big[: config.max_new_segments - state.created]:

@@ -195,9 +195,11 @@ def triangulate(
     # the leave-one-out test solves C variants of a candidate point: budget for the worst case
     per_point = 64 * C * max(C, 1) * uv.element_size()
     step = max(1, config.chunk_bytes // per_point)
-    parts = [_triangulate_chunk(geo, ideal[s : s + step], seen[s : s + step], config) for s in range(0, F * N, step)]
+    parts = [_triangulate_chunk(geo, ideal[s : s + step], seen[s : s + step], config)
+             for s in range(0, F * N, step)]
     if parts:
-        X, used, dropped, ok, rejected, err, lam_min, noise_samples = (torch.cat(p, 0) for p in zip(*parts))
+        cat = (torch.cat(p, 0) for p in zip(*parts, strict=True))
+        X, used, dropped, ok, rejected, err, lam_min, noise_samples = cat
     else:
         X = uv.new_zeros(0, 3)
         used = dropped = seen

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from .. import config as config_module
+from ..evaluate import accuracy_table
 
 HISTORY_COLUMNS = ("frame", "ambiguous_voxels", "unassigned_voxels", "segments", "seconds")
 
@@ -131,7 +132,7 @@ def _write_all(result, root: Path, accuracy, progress) -> None:
 
         write_report(root / "report.html", summary=summary(result), history=list(result.history), motions=motions,
                      segment_ids=seg.segment_ids, timings=result.timings, images=images, joints=joints,
-                     accuracy=accuracy, names=names, centroids=result.kinematics.centroids.float())
+                     accuracy=None if accuracy is None else accuracy_table(accuracy), names=names, centroids=result.kinematics.centroids.float())
         progress("report")
 
 

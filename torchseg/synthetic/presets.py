@@ -160,20 +160,22 @@ def humanoid(F: int = 11) -> Preset:
     s = _ramp(F)
     wave = np.sin(2 * np.pi * s)
     zero = np.zeros(F)
+    # every joint turns by 25 degrees or more over the sequence, so that noisy points still
+    # tell the segments apart (pair distances must change by well over the noise)
     poses = {
-        "pelvis": _root(F, np.stack([zero, 0.06 * s, 0.96 + zero], -1), np.stack([zero, zero, 0.12 * wave], -1)),
-        "torso": _ball(np.stack([0.08 * s, zero, -0.15 * wave], -1)),
-        "head": _ball(np.stack([-0.25 * s, zero, 0.3 * wave], -1)),
+        "pelvis": _root(F, np.stack([zero, 0.06 * s, 0.96 + zero], -1), np.stack([zero, zero, np.deg2rad(30) * s], -1)),
+        "torso": _ball(np.stack([np.deg2rad(35) * s, zero, -np.deg2rad(30) * np.sin(np.pi * s)], -1)),
+        "head": _ball(np.stack([-np.deg2rad(40) * s, zero, np.deg2rad(30) * np.sin(np.pi * s)], -1)),
         # right arm raised sideways and waving at the elbow
         "right_upper_arm": _ball(np.stack([zero, -np.deg2rad(80) * s, zero], -1)),
         "right_forearm": _hinge(lateral, np.deg2rad(20) + np.deg2rad(15) * (1 - np.cos(2 * np.pi * s))),
-        "left_upper_arm": _ball(np.stack([np.deg2rad(18) * wave, zero, zero], -1)),
+        "left_upper_arm": _ball(np.stack([np.deg2rad(40) * np.sin(np.pi * s), zero, zero], -1)),
         "left_forearm": _hinge(lateral, np.deg2rad(40) * s),
-        # a step with the left leg
-        "left_thigh": _ball(np.stack([np.deg2rad(35) * np.sin(np.pi * s), zero, zero], -1)),
-        "left_shin": _hinge(lateral, -np.deg2rad(50) * np.sin(np.pi * s)),
-        "right_thigh": _ball(np.stack([-np.deg2rad(10) * np.sin(np.pi * s), zero, zero], -1)),
-        "right_shin": _hinge(lateral, -np.deg2rad(12) * s),
+        # a step with the left leg, the right leg pushing off behind
+        "left_thigh": _ball(np.stack([np.deg2rad(45) * np.sin(np.pi * s), zero, zero], -1)),
+        "left_shin": _hinge(lateral, -np.deg2rad(60) * np.sin(np.pi * s)),
+        "right_thigh": _ball(np.stack([-np.deg2rad(40) * np.sin(np.pi * s), zero, zero], -1)),
+        "right_shin": _hinge(lateral, -np.deg2rad(50) * s),
     }
     return Preset(
         name="humanoid",
@@ -181,7 +183,7 @@ def humanoid(F: int = 11) -> Preset:
         joint_poses=np.stack([poses[seg.name] for seg in segs], 1),
         rings=[Ring(6, 3.0, 0.6, 0.0, (0, 0, 0.9)), Ring(6, 3.0, 2.1, np.pi / 6, (0, 0, 0.9))],
         bounds=((-0.75, -0.55, 0.0), (0.75, 0.65, 1.8)),
-        focal=560.0,
+        focal=620.0,
         noise_px=0.5,
         occlusion=True,
         joint_clearance=0.07,

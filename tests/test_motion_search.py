@@ -1,0 +1,386 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchseg.errors import ConfigError, ShapeError
+from torchseg.grid import VoxelGrid
+from torchseg.motion import RigidMotion, axis_angle_to_matrix, kabsch, motion_error, rotation_angle
+from torchseg.motion_search import (
+    MotionSearchConfig,
+    estimate_motion,
+    refine_motion,
+    region_near_points,
+    robust_kabsch,
+    so3_grid,
+    track_motions,
+)
+
+DEG = math.pi / 180
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    # the searches run many small ops; on a shared machine intra-op threads only wait on
+    # each other (10x slower under load), and single-threaded results are the same
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _random_motion(g, dtype=torch.float64):
+    R = axis_angle_to_matrix(torch.randn(3, generator=g, dtype=dtype) * 1.5)
+    return RigidMotion(R, torch.randn(3, generator=g, dtype=dtype) * 0.3)
+
+
+# robust Kabsch -------------------------------------------------------------------------
+
+
+def test_robust_kabsch_recovers_a_random_motion_noise_free(device):
+    g = torch.Generator().manual_seed(0)
+    for P in (3, 4, 9):
+        truth = _random_motion(g)
+        src = torch.randn(P, 3, generator=g, dtype=torch.float64) * 0.2
+        motion, inliers = robust_kabsch(src.to(device), truth.apply(src).to(device))
+        assert bool(inliers.all())
+        assert torch.linalg.det(motion.R).item() == pytest.approx(1.0, abs=1e-9)  # never a reflection
+        rot, trans = motion_error(motion.to("cpu"), truth)
+        assert float(rot) < 1e-6 and float(trans) < 1e-6
+
+
+def test_robust_kabsch_survives_one_wrong_point():
+    g = torch.Generator().manual_seed(1)
+    truth = _random_motion(g)
+    src = torch.randn(6, 3, generator=g, dtype=torch.float64) * 0.2
+    dst = truth.apply(src) + torch.randn(6, 3, generator=g, dtype=torch.float64) * 1e-4
+    dst[2] += torch.tensor([0.15, -0.1, 0.05], dtype=torch.float64)  # a mislabelled point
+    plain_rot, _ = motion_error(kabsch(src, dst), truth)
+    motion, inliers = robust_kabsch(src, dst, inlier_distance=0.02)
+    rot, trans = motion_error(motion, truth)
+    assert inliers.tolist() == [True, True, False, True, True, True]
+    assert float(plain_rot) > 5 * DEG  # the outlier does spoil plain Kabsch
+    assert float(rot) < 0.1 * DEG and float(trans) < 1e-3
+
+
+def test_robust_kabsch_bad_inputs():
+    with pytest.raises(ShapeError, match="at least 3 points"):
+        robust_kabsch(torch.zeros(2, 3), torch.zeros(2, 3))
+    with pytest.raises(ShapeError, match=r"target: expected shape \(P, 3\), got \(4, 2\)"):
+        robust_kabsch(torch.zeros(4, 3), torch.zeros(4, 2))
+
+
+# SO(3) grid and regions ------------------------------------------------------------------
+
+
+def test_so3_grid_is_uniform_and_covers():
+    grid = so3_grid(4096, dtype=torch.float64)
+    assert grid.shape == (4096, 3, 3)
+    eye = torch.eye(3, dtype=torch.float64)
+    torch.testing.assert_close(grid @ grid.transpose(-1, -2), eye.expand(4096, 3, 3), rtol=0, atol=1e-9)
+    assert bool((torch.linalg.det(grid) > 0).all())
+    g = torch.Generator().manual_seed(2)
+    probes = so3_grid(1, dtype=torch.float64)[0] @ axis_angle_to_matrix(
+        torch.randn(300, 3, generator=g, dtype=torch.float64) * 2)
+    nearest = rotation_angle(probes[:, None].transpose(-1, -2) @ grid[None]).min(-1).values
+    # cells of 8 pi^2 / 4096 rad^3: a ball of the same volume has a radius of about 12 degrees
+    assert float(nearest.max()) < 20 * DEG and float(nearest.mean()) < 12 * DEG
+    with pytest.raises(ShapeError):
+        so3_grid(0)
+
+
+def test_region_near_points_matches_brute_force():
+    g = torch.Generator().manual_seed(3)
+    hull = torch.rand(500, 3, generator=g)
+    pts = torch.rand(4, 3, generator=g)
+    pts[1] = math.nan  # a missing point is ignored
+    got = region_near_points(hull, pts, 0.2, chunk_bytes=64)
+    h, p = hull.numpy(), pts.numpy()
+    expected = [any(np.linalg.norm(x - q) <= 0.2 for q in p if not np.isnan(q).any()) for x in h]
+    assert got.tolist() == expected and 0 < sum(expected) < 500
+    assert not bool(region_near_points(hull, pts[1:2], 0.5).any())
+    assert region_near_points(hull[:0], pts, 0.5).shape == (0,)
+    with pytest.raises(ShapeError, match="radius"):
+        region_near_points(hull, pts, -1.0)
+
+
+# an exactly known object -------------------------------------------------------------------
+
+TOY_GRID = VoxelGrid((-0.2, -0.2, -0.2), 0.01, (41, 41, 41))
+# an L-shaped block with a stub: no symmetry; faces kept off the voxel lattice
+TOY_BOXES = torch.tensor([[[-0.10, -0.03, -0.025], [0.10, 0.03, 0.025]],
+                          [[0.04, 0.03, -0.025], [0.10, 0.11, 0.025]],
+                          [[-0.10, -0.03, 0.025], [-0.05, 0.02, 0.07]]]) + torch.tensor([0.0031, 0.0047, 0.0023])
+TOY_POINTS = torch.tensor([[0.1031, 0.0047, 0.0273], [-0.0669, -0.0253, 0.0023], [0.0731, 0.1147, 0.0023]])
+
+
+def _toy(frames=5, fractional=True):
+    """Hulls (F, X, Y, Z) of the toy object turning 20 degrees per frame, its motions (F,) and points (F, 3, 3).
+
+    Fractional hulls hold the share of 4^3 sub-samples inside each voxel (anti-aliased);
+    bool hulls test voxel centres.
+    """
+    omega = torch.tensor([0.3, -0.5, 0.8])
+    omega = omega / omega.norm() * 20 * DEG
+    k = torch.arange(frames, dtype=torch.float32)
+    truth = RigidMotion(axis_angle_to_matrix(omega * k[:, None]), torch.tensor([0.01, -0.005, 0.008]) * k[:, None])
+    n = 4 if fractional else 1
+    offsets = (torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5) / n - 0.5
+    samples = (TOY_GRID.centres().reshape(-1, 1, 3) + offsets * TOY_GRID.voxel_size).reshape(-1, 3)
+    back = truth.inverse().apply(samples)  # (F, N, 3)
+    inside = ((back[..., None, :] >= TOY_BOXES[:, 0]) & (back[..., None, :] <= TOY_BOXES[:, 1])).all(-1).any(-1)
+    hulls = inside.reshape(frames, -1, n**3).float().mean(-1).reshape(frames, *TOY_GRID.shape)
+    points = truth.apply(TOY_POINTS.expand(frames, 3, 3))
+    return (hulls if fractional else hulls > 0.5), truth, points
+
+
+TOY_CONFIG = MotionSearchConfig(local_radius_deg=25.0, translation_radius=1.0)
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return _toy()
+
+
+@pytest.mark.parametrize("count", [3, 2, 1, 0])
+def test_toy_tracks_20_degrees_per_frame(toy, count):
+    hulls, truth, points = toy
+    region = TOY_GRID.centres()[hulls[0] >= 0.5]
+    guesses = RigidMotion.identity(5) if count == 0 else None  # 0 points: start from a resting neighbour
+    # 0 points: a coarser 6-D start (a subsample of the band) keeps the test fast
+    config = TOY_CONFIG if count else MotionSearchConfig(local_radius_deg=25.0, translation_radius=2.0,
+                                                         coarse_max_points=256)
+    motions, scores = track_motions(points[0, :count], points[:, :count], region, hulls, TOY_GRID, 0,
+                                    guesses, config)
+    rot, trans = motion_error(motions, truth, region.mean(0))
+    assert float(rotation_angle(truth.R[1] @ truth.R[0].T)) == pytest.approx(20 * DEG, abs=1e-4)
+    assert float(rot.max()) < 1 * DEG and float(trans.max()) < 5e-3
+    assert float(scores.min()) > 0.9
+
+
+def test_toy_binary_hull_limit_is_a_few_degrees():
+    # centre-sampled (aliased) hulls bias the optimum; the searches stay within a few degrees
+    hulls, truth, points = _toy(frames=3, fractional=False)
+    region = TOY_GRID.centres()[hulls[0]]
+    motions, _ = track_motions(points[0, :2], points[:, :2], region, hulls, TOY_GRID, 0, None, TOY_CONFIG)
+    rot, trans = motion_error(motions, truth, region.mean(0))
+    assert float(rot.max()) < 4 * DEG and float(trans.max()) < 5e-3
+
+
+def test_toy_from_the_middle_frame_and_without_a_shell(toy):
+    hulls, truth, points = toy
+    region = TOY_GRID.centres()[hulls[2] >= 0.5]
+    motions, _ = track_motions(points[2, :2], points[:, :2], region, hulls, TOY_GRID, 2, None, TOY_CONFIG)
+    expected = truth.compose(truth[2].inverse())  # frame_k_from_frame_2
+    rot, trans = motion_error(motions, expected, region.mean(0))
+    assert float(rot[2]) == 0 and float(rot.max()) < 1 * DEG and float(trans.max()) < 5e-3
+    # without the reference hull only the region itself is scored
+    m, score = estimate_motion(points[2, :2], points[3, :2], region, hulls[3], TOY_GRID, motions[2], TOY_CONFIG)
+    rot, _ = motion_error(m, expected[3], region.mean(0))
+    assert float(rot) < 3 * DEG and 0.9 < score <= 1
+
+
+def test_refine_motion_improves_a_perturbed_motion(toy):
+    hulls, truth, points = toy
+    region = TOY_GRID.centres()[hulls[0] >= 0.5]
+    off = RigidMotion(axis_angle_to_matrix(torch.tensor([2.0, -1.5, 1.0]) * DEG), torch.tensor([0.004, -0.003, 0.002]))
+    start = off.compose(truth[3])
+    before = motion_error(start, truth[3], region.mean(0))
+    for count in (0, 1, 2):
+        m, score = refine_motion(region, hulls[3], TOY_GRID, start, TOY_CONFIG, ref_hull=hulls[0],
+                                 ref_points=points[0, :count], cur_points=points[3, :count])
+        rot, trans = motion_error(m, truth[3], region.mean(0))
+        assert float(rot) < min(0.5 * DEG, float(before[0]) / 4) and float(trans) < 2e-3
+        assert score > 0.95
+    # with three or more points the motion is theirs already
+    m, _ = refine_motion(region, hulls[3], TOY_GRID, truth[3], TOY_CONFIG, ref_hull=hulls[0],
+                         ref_points=points[0], cur_points=points[3])
+    torch.testing.assert_close(m.R, truth[3].R)
+
+
+def test_three_points_with_one_wrong_are_resolved_by_the_region(toy):
+    hulls, truth, points = toy
+    region = TOY_GRID.centres()[hulls[0] >= 0.5]
+    cur = points[1].clone()
+    cur[2] += torch.tensor([0.05, 0.04, -0.03])
+    m, _ = estimate_motion(points[0], cur, region, hulls[1], TOY_GRID, truth[0], TOY_CONFIG, hulls[0])
+    rot, trans = motion_error(m, truth[1], region.mean(0))
+    assert float(rot) < 1 * DEG and float(trans) < 5e-3
+    missing = points[1].clone()
+    missing[0] = math.nan  # NaN rows are missing: two points are left
+    m, _ = estimate_motion(points[0], missing, region, hulls[1], TOY_GRID, truth[0], TOY_CONFIG, hulls[0])
+    rot, _ = motion_error(m, truth[1], region.mean(0))
+    assert float(rot) < 1 * DEG
+
+
+def test_collinear_points_fall_back_to_the_axis_search(toy):
+    hulls, truth, points = toy
+    region = TOY_GRID.centres()[hulls[0] >= 0.5]
+    a, b = TOY_POINTS[0], TOY_POINTS[1]
+    line = torch.stack([a, (2 * a + b) / 3, b])  # three points on one line leave the angle about it free
+    m, _ = estimate_motion(line, truth[1].apply(line), region, hulls[1], TOY_GRID, truth[0], TOY_CONFIG, hulls[0])
+    rot, trans = motion_error(m, truth[1], region.mean(0))
+    assert float(rot) < 1 * DEG and float(trans) < 5e-3
+
+
+# the presets ---------------------------------------------------------------------------------
+
+
+def _carved(preset, size="small"):
+    pytest.importorskip("torchseg.synthetic")
+    from torchseg.hull import HullConfig, carve, scene_grid
+    from torchseg.synthetic import make_scene
+
+    syn = make_scene(preset, size=size, seed=0)
+    grid = scene_grid(syn.scene, HullConfig(voxel_size=syn.voxel_size))
+    hulls = carve(syn.scene.cameras, syn.scene.silhouettes, grid)
+    return syn, grid, hulls
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return _carved("arm")
+
+
+@pytest.fixture(scope="module")
+def arm_hand():
+    return _carved("arm_hand")
+
+
+def _track(data, segment, count, region_kind, guesses=None):
+    syn, grid, hulls = data
+    truth = syn.truth
+    s = truth.segment_names.index(segment)
+    centres = grid.centres()
+    own = centres[(truth.labels(grid) == s + 1) & hulls[0]]
+    points = truth.points3d[:, (truth.point_segment == s).nonzero().squeeze(1)[:count]]
+    if region_kind == "segment":
+        region = own
+    else:
+        hull_points = centres[hulls[0]]
+        region = hull_points[region_near_points(hull_points, points[0], MotionSearchConfig().region_radius)]
+    motions, _ = track_motions(points[0], points, region, hulls, grid, 0, guesses)
+    rot, trans = motion_error(motions, truth.motions[s], own.mean(0))
+    return rot[1:] / DEG, trans[1:] * 1000
+
+
+# Measured on the presets as generated (2 cm voxels, 8 cameras), the hull's aliasing and
+# phantom volume put the best overlap a degree or two off the truth in some frames (the toy
+# above shows the searches themselves reach 0.1 degrees on anti-aliased hulls). Bounds:
+# the measured worst frame with some margin; the mean error bounds the typical frame.
+@pytest.mark.parametrize("preset", ["arm", "arm_hand"])
+@pytest.mark.parametrize("segment", ["upper_arm", "forearm"])
+@pytest.mark.parametrize("region_kind", ["segment", "near"])
+def test_preset_two_point_search(preset, segment, region_kind, request):
+    rot, trans = _track(request.getfixturevalue(preset), segment, 2, region_kind)
+    assert float(trans.max()) < 5.0
+    assert float(rot.max()) < 4.5 and float(rot.mean()) < 2.0
+
+
+@pytest.mark.parametrize("segment", ["upper_arm", "forearm"])
+@pytest.mark.parametrize("region_kind", ["segment", "near"])
+def test_preset_one_point_search(arm, segment, region_kind):
+    rot, trans = _track(arm, segment, 1, region_kind)
+    if region_kind == "segment":
+        assert float(trans.max()) < 5.0 and float(rot.max()) < 4.5 and float(rot.mean()) < 2.5
+    else:  # a ball of hull around one point pins the rotation least
+        assert float(trans.max()) < 10.0 and float(rot.max()) < 7.0 and float(rot.mean()) < 4.5
+
+
+def test_preset_hand_without_points(arm_hand):
+    syn, _, _ = arm_hand
+    forearm = syn.truth.motions[syn.truth.segment_names.index("forearm")]
+    hand = syn.truth.motions[syn.truth.segment_names.index("hand")]
+    rot, trans = _track(arm_hand, "hand", 0, "segment", guesses=forearm)
+    guess_rot, _ = motion_error(forearm, hand)
+    assert float(guess_rot.max()) > 40 * DEG  # the wrist turns far from the neighbour's motion
+    assert float(rot.max()) < 12.0 and float(rot.mean()) < 7.0 and float(trans.max()) < 15.0
+
+
+@pytest.mark.slow
+def test_preset_two_point_search_at_full_size():
+    # at 1 cm voxels the 2-point search meets 1 degree and 5 mm on every frame
+    data = _carved("arm", size="full")
+    for segment in ("upper_arm", "forearm"):
+        rot, trans = _track(data, segment, 2, "segment")
+        assert float(rot.max()) < 1.0 and float(trans.max()) < 5.0
+
+
+# bad inputs ----------------------------------------------------------------------------------
+
+
+def test_bad_inputs_raise(toy):
+    hulls, truth, points = toy
+    region = TOY_GRID.centres()[hulls[0] >= 0.5]
+    target = hulls[1] >= 0.5
+    with pytest.raises(ShapeError, match=r"cur_points: expected shape \(3, 3\), got \(2, 3\)"):
+        estimate_motion(points[0], points[1, :2], region, target, TOY_GRID)
+    with pytest.raises(ShapeError, match=r"region: expected shape \(V, 3\)"):
+        estimate_motion(points[0], points[1], region[:, :2], target, TOY_GRID)
+    with pytest.raises(ShapeError, match=r"target: expected shape \(41, 41, 41\), got \(41, 41\)"):
+        estimate_motion(points[0], points[1], region, target[0], TOY_GRID)
+    with pytest.raises(ShapeError, match="dtype bool"):
+        estimate_motion(points[0], points[1], region, target.long(), TOY_GRID)
+    with pytest.raises(ShapeError, match="VoxelGrid"):
+        estimate_motion(points[0], points[1], region, target, (41, 41, 41))
+    with pytest.raises(ShapeError, match="init: expected a RigidMotion"):
+        estimate_motion(points[0], points[1], region, target, TOY_GRID, init=torch.eye(4))
+    with pytest.raises(ShapeError, match="batch shape"):
+        estimate_motion(points[0], points[1], region, target, TOY_GRID, init=RigidMotion.identity(2, 2))
+    with pytest.raises(ConfigError, match="MotionSearchConfig"):
+        estimate_motion(points[0], points[1], region, target, TOY_GRID, config={"score_mode": "nearest"})
+    with pytest.raises(ShapeError, match="both or neither"):
+        refine_motion(region, target, TOY_GRID, truth[1], ref_points=points[0])
+    with pytest.raises(ShapeError, match=r"targets: expected 5 frames like points"):
+        track_motions(points[0], points, region, hulls[:3], TOY_GRID)
+    with pytest.raises(ShapeError, match="reference_frame"):
+        track_motions(points[0], points, region, hulls, TOY_GRID, reference_frame=5)
+    with pytest.raises(ShapeError, match=r"guesses: expected a RigidMotion of batch shape \(5,\)"):
+        track_motions(points[0], points, region, hulls, TOY_GRID, guesses=RigidMotion.identity(2))
+
+
+def test_config_validation():
+    with pytest.raises(ConfigError, match=r"motion.score_mode: expected one of \['nearest', 'trilinear'\]"):
+        MotionSearchConfig(score_mode="linear")
+    with pytest.raises(ConfigError, match="motion.backend"):
+        MotionSearchConfig(backend="jit")
+    with pytest.raises(ConfigError, match="motion.axis_fine_step_deg"):
+        MotionSearchConfig(axis_fine_step_deg=0)
+    with pytest.raises(ConfigError, match="motion.so3_grid_size"):
+        MotionSearchConfig(so3_grid_size=0)
+    with pytest.raises(ConfigError, match="motion.shell_voxels"):
+        MotionSearchConfig(shell_voxels=-1)
+
+
+def test_empty_region_scores_zero(toy):
+    hulls, truth, points = toy
+    m, score = estimate_motion(points[0, :2], points[1, :2], torch.zeros(0, 3), hulls[1] >= 0.5, TOY_GRID,
+                               truth[0], TOY_CONFIG)
+    assert score == 0.0 and m.batch_shape == ()
+
+
+def test_inputs_not_modified(toy):
+    hulls, truth, points = toy
+    region = TOY_GRID.centres()[hulls[0] >= 0.5]
+    copies = [x.clone() for x in (points, region, hulls)]
+    estimate_motion(points[0, :1], points[1, :1], region, hulls[1], TOY_GRID, truth[0], TOY_CONFIG, hulls[0])
+    for a, b in zip(copies, (points, region, hulls), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_axis_search_scores_the_whole_circle_in_one_batch(toy, monkeypatch):
+    import torchseg.motion_search as ms
+
+    hulls, truth, points = toy
+    region = TOY_GRID.centres()[hulls[0] >= 0.5]
+    calls = []
+    original = ms._Scorer.coarse
+
+    def counting(self, motion):
+        calls.append(motion.batch_shape[0])
+        return original(self, motion)
+
+    monkeypatch.setattr(ms._Scorer, "coarse", counting)
+    estimate_motion(points[0, :2], points[1, :2], region, hulls[1], TOY_GRID, truth[0], TOY_CONFIG, hulls[0])
+    assert calls == [181]  # 2-degree steps round the full circle

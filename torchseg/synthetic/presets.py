@@ -169,7 +169,7 @@ def humanoid(F: int = 11) -> Preset:
         # right arm raised sideways and waving at the elbow
         "right_upper_arm": _ball(np.stack([zero, -np.deg2rad(80) * s, zero], -1)),
         "right_forearm": _hinge(lateral, np.deg2rad(20) + np.deg2rad(15) * (1 - np.cos(2 * np.pi * s))),
-        "left_upper_arm": _ball(np.stack([np.deg2rad(40) * np.sin(np.pi * s), zero, zero], -1)),
+        "left_upper_arm": _ball(np.stack([np.deg2rad(30) * np.sin(np.pi * s), zero, zero], -1)),
         "left_forearm": _hinge(lateral, np.deg2rad(40) * s),
         # a step with the left leg, the right leg pushing off behind
         "left_thigh": _ball(np.stack([np.deg2rad(45) * np.sin(np.pi * s), zero, zero], -1)),

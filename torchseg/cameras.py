@@ -127,7 +127,8 @@ class Cameras:
         xn = Xc[..., :2] / zs.unsqueeze(-1)  # (*, C, N, 2) normalised image plane
         K = self.K.to(X.dtype)
         uv = xn * K[:, None, [0, 1], [0, 1]] + K[:, None, [0, 1], [2, 2]]  # fx x + cx, fy y + cy
-        uv = uv + xn[..., 1:2] * K[:, None, 0:1, 1]  # skew
+        skew = torch.cat([xn[..., 1:2] * K[:, None, 0:1, 1], torch.zeros_like(xn[..., 1:2])], -1)
+        uv = uv + skew  # u += s y
         if distort and self.has_distortion:
             uv = distort_points(uv, K, self.dist.to(X.dtype))
         return uv, z

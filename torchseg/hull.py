@@ -28,9 +28,9 @@ from .scene import Scene
 #: Valid values of ``HullConfig.outside_image``.
 OUTSIDE_IMAGE = ("abstain", "empty")
 
-#: Bytes held per voxel and camera while projecting: some 30 live (C, n) float
-#: intermediates of the distortion polynomial plus the gather index.
-_PROJECTION_FLOATS = 30
+#: Floats held per voxel and camera while projecting: the (C, n) intermediates of
+#: kornia's distortion polynomial (measured peak ~38) plus the gather index.
+_PROJECTION_FLOATS = 40
 #: Cell corners closer to a camera's focal plane than this fraction of the scene's
 #: coordinate scale are treated as of unknown side, so float rounding of the depth of a
 #: voxel centre can never contradict a cell's verdict.

@@ -285,9 +285,10 @@ def _nearest_kernel(A, D, w, v, table, hi, strides):
     j = torch.minimum(y, hi[1]).to(torch.int32)
     k = torch.minimum(z, hi[2]).to(torch.int32)
     flat = i * strides[0] + j * strides[1] + k
+    # a float64 sum: V ~ 1e5 float32 terms summed in sequence would lose ~1e-5
     if v is None:
-        return (table[flat] * w).sum(-1)
-    return 1 - ((table[flat] - v).square() * w).sum(-1)
+        return (table[flat] * w).sum(-1, dtype=torch.float64).to(A.dtype)
+    return (1 - ((table[flat] - v).square() * w).sum(-1, dtype=torch.float64)).to(A.dtype)
 
 
 _compiled = {"fn": None, "failed": False}

@@ -57,6 +57,8 @@ class SegmentationConfig:
     """... and of at least this fraction of the reference hull"""
     max_new_segments: int = 8
     """at most this many segments are created from unclaimed volume over a run"""
+    depth_cap_voxels: int = 4
+    """resolution compares hull depths up to this many voxels (deeper counts as this deep)"""
     chunk_bytes: int = 256 * 2**20
     """memory budget (bytes) of the batched voxel-consistency test"""
 
@@ -66,7 +68,7 @@ class SegmentationConfig:
                               f"got {self.refine_motions!r}")
         if self.connectivity not in (6, 18, 26):
             raise ConfigError(f"segmentation.connectivity: expected one of (6, 18, 26), got {self.connectivity!r}")
-        for name in ("tolerance_voxels", "min_region_voxels", "max_new_segments", "chunk_bytes"):
+        for name in ("tolerance_voxels", "min_region_voxels", "max_new_segments", "depth_cap_voxels", "chunk_bytes"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ConfigError(f"segmentation.{name}: expected an integer >= 0, got {v!r}")
@@ -502,61 +504,77 @@ def _discover_segments(state, config, motion_config) -> None:
 def _resolve(state, vox_label, ids, config) -> tuple[torch.Tensor, torch.Tensor]:
     """Every hull voxel's most consistent segment and the margin it wins by.
 
-    Consistency = the fraction of accepted folded frames in which the voxel, moved by the
-    segment's motion, lands in the hull. Ties (voxels near a joint, consistent with two
-    segments in every frame) go to the segment whose exclusive voxels are nearest, and
-    the confidence there is the relative distance margin.
+    Among the segments that claim a voxel (every segment, for an unclaimed one) the voxel
+    goes to the one whose motion best keeps its depth in the hull: the residual is the mean
+    over the segment's accepted folded frames of ``|D_k(M_s(k) v) - D_ref(v)|``, D the
+    hull's signed depth in voxels (capped at ``depth_cap_voxels``). A voxel moved by its
+    own segment's motion keeps its depth; a wrong motion takes it where the depth differs
+    or out of the hull. Near-ties go to the segment whose own voxels are nearest.
+    Confidence is the relative margin over the runner-up, ``(r2 - r1) / (r2 + r1)``.
     """
     S, V = len(state.segments), vox_label.shape[0]
     dev = vox_label.device
     if S == 0:
         return torch.full((V,), OUTSIDE, dtype=torch.int16, device=dev), torch.zeros(V, device=dev)
-    frames = state.folded[1:]
-    if frames:
-        rows = _consistent_rows(state, config).float()  # (S, T, V)
-        accepted = torch.tensor([[f not in seg.skipped for f in frames] for seg in state.segments],
-                                device=dev, dtype=rows.dtype)  # (S, T)
-        score = (rows * accepted[..., None]).sum(1) / accepted.sum(1, keepdim=True).clamp_min(1)  # (S, V)
-    else:
-        score = torch.ones(S, V, device=dev)
-    # the candidate masks already encode connectivity: prefer a segment that claims the voxel
-    score = score + state.masks.float()
-    distance = _distance_to_own(state)  # (S, V) metres
-    best = torch.stack([score, -distance], -1)  # lexicographic: score, then nearness
-    top_score = score.max(0).values
-    tied = score >= top_score - 1e-6  # (S, V)
-    dist_tied = torch.where(tied, distance, torch.full_like(distance, math.inf))
-    choice = dist_tied.argmin(0)
+    cap = config.depth_cap_voxels
+    idx = state.hull_index
+    depth_ref = _depth(state.ref_hull, cap)[idx[:, 0], idx[:, 1], idx[:, 2]]  # (V,)
+    residual = torch.zeros(S, V, device=dev)
+    count = torch.zeros(S, 1, device=dev)
+    for frame in state.folded[1:]:  # a loop over frames; segments and voxels are batched
+        depth = _depth(state.hulls[frame], cap)
+        motions = RigidMotion.stack([seg.motions[frame] for seg in state.segments])
+        moved = sample_moved(depth, state.grid, state.hull_points, motions, fill=-float(cap),
+                             chunk_bytes=config.chunk_bytes)  # (S, V)
+        accepted = torch.tensor([[frame not in seg.skipped] for seg in state.segments], device=dev,
+                                dtype=residual.dtype)
+        residual += accepted * (moved - depth_ref).abs()
+        count += accepted
+    residual = residual / count.clamp_min(1)
+    candidates = state.masks | (state.claims == 0)[None]
+    distance = _distance_to_own(state, config) / state.grid.voxel_size  # (S, V) voxels
+    # a hundredth of a voxel of residual per voxel of distance: nearness only breaks near-ties
+    cost = torch.where(candidates, residual + 0.01 * distance.clamp_max(1e4), torch.full_like(residual, math.inf))
+    choice = cost.argmin(0)
     resolved = ids[choice]
-    two = torch.topk(score, k=min(2, S), dim=0).values
-    margin = (two[0] - two[1]).clamp(0, 1) if S > 1 else torch.ones(V, device=dev)
-    d_sorted = torch.sort(dist_tied, dim=0).values
     if S > 1:
-        d1, d2 = d_sorted[0], d_sorted[1]
-        near_margin = torch.where(torch.isfinite(d2), (d2 - d1) / (d2 + d1).clamp_min(1e-9), torch.ones_like(d1))
+        two = torch.topk(cost, k=2, dim=0, largest=False).values
+        r1, r2 = two[0], two[1]
+        confidence = torch.where(torch.isfinite(r2), (r2 - r1) / (r2 + r1).clamp_min(1e-6), torch.ones_like(r1))
     else:
-        near_margin = torch.ones(V, device=dev)
-    confidence = torch.where(margin > 0, margin, near_margin.clamp(0, 1))
-    del best
-    return resolved, confidence
+        confidence = torch.ones(V, device=dev)
+    return resolved, confidence.clamp(0, 1)
 
 
-def _distance_to_own(state) -> torch.Tensor:
-    """(S, V) distance (m) of every hull voxel to each segment's exclusive voxels (inf if none)."""
+def _depth(hull: torch.Tensor, cap: int) -> torch.Tensor:
+    """Signed depth (X, Y, Z) float in voxels (chessboard metric): 1..cap inside the hull, -1..-cap outside."""
+    inside = hull.float()[None, None]
+    out = torch.zeros(hull.shape, device=hull.device)
+    eroded, dilated = inside, inside
+    for _ in range(cap):  # cap ~ 4 passes of a 3x3x3 pooling
+        out += eroded[0, 0] - (1 - dilated[0, 0])
+        eroded = -torch.nn.functional.max_pool3d(-eroded, 3, 1, 1)
+        dilated = torch.nn.functional.max_pool3d(dilated, 3, 1, 1)
+    return out
+
+
+def _distance_to_own(state, config) -> torch.Tensor:
+    """(S, V) distance (m) of every hull voxel to each segment's own voxels (inf if none).
+
+    A segment's own voxels are those it claims alone and its seeds (the voxels at its
+    observation points): a segment wedged between others keeps the region its points mark.
+    """
     S, V = len(state.segments), state.hull_points.shape[0]
-    own = state.masks & (state.claims == 1)
+    own = (state.masks & (state.claims == 1)) | (_cores(state, config) & state.masks)
     out = torch.full((S, V), math.inf, device=state.ref_hull.device, dtype=state.hull_points.dtype)
-    need = ~own.any(0)  # voxels with an exclusive owner are at distance 0 of it
     out[own] = 0.0
-    pts = state.hull_points[need]
-    if pts.shape[0] == 0:
-        return out
     for s in range(S):  # a loop over segments; points are batched in chunks
         src = state.hull_points[own[s]]
-        if src.shape[0] == 0:
+        need = ~own[s]
+        if src.shape[0] == 0 or not bool(need.any()):
             continue
         step = max(1, (64 * 2**20) // (4 * src.shape[0]))
-        d = torch.cat([torch.cdist(chunk, src).min(1).values for chunk in pts.split(step)])
+        d = torch.cat([torch.cdist(chunk, src).min(1).values for chunk in state.hull_points[need].split(step)])
         out[s, need] = d
     return out
 
@@ -586,8 +604,21 @@ def lands_inside(points: torch.Tensor, motions: RigidMotion, table: torch.Tensor
     0 the nearest voxel must be occupied, else an occupied voxel centre must lie within
     L-infinity distance < tolerance voxels. Beyond the grid is outside.
     """
+    shift = 1 if tolerance > 0 else 0
+    rounding = torch.floor if tolerance > 0 else torch.round
+    return _gather_moved(table, grid, points, motions, False, rounding, shift, chunk_bytes)
+
+
+def sample_moved(volume: torch.Tensor, grid: VoxelGrid, points: torch.Tensor, motions: RigidMotion,
+                 fill: float = 0.0, chunk_bytes: int = 256 * 2**20) -> torch.Tensor:
+    """(K, V): ``volume`` (X, Y, Z) at the nearest voxel of points (V, 3) moved by motions (K,); ``fill`` off the grid."""
+    return _gather_moved(volume, grid, points, motions, fill, torch.round, 0, chunk_bytes)
+
+
+def _gather_moved(table, grid, points, motions, fill, rounding, shift, chunk_bytes) -> torch.Tensor:
+    """table[rounding(index of R p + t) + shift] for all K motions and V points, ``fill`` outside."""
     K, V = motions.batch_shape[0], points.shape[0]
-    out = torch.zeros(K, V, dtype=torch.bool, device=points.device)
+    out = torch.full((K, V), fill, dtype=table.dtype, device=points.device)
     if K == 0 or V == 0:
         return out
     size = torch.tensor(table.shape, device=points.device)
@@ -600,12 +631,11 @@ def lands_inside(points: torch.Tensor, motions: RigidMotion, table: torch.Tensor
         R = motions.R[k0 : k0 + step].to(points.dtype)
         t = motions.t[k0 : k0 + step].to(points.dtype)
         # in index units: q' = R q + (R o + t - o) / voxel_size
-        shift = ((R @ o) + t - o) / grid.voxel_size  # (k, 3)
-        moved = q @ R.transpose(-1, -2) + shift[:, None, :]  # (k, V, 3)
-        idx = (torch.floor(moved) + 1 if tolerance > 0 else torch.round(moved)).long()
+        offset = ((R @ o) + t - o) / grid.voxel_size  # (k, 3)
+        idx = (rounding(q @ R.transpose(-1, -2) + offset[:, None, :]) + shift).long()  # (k, V, 3)
         ok = ((idx >= 0) & (idx < size)).all(-1)
         lin = (idx.clamp_min(0) * strides).sum(-1).clamp_max(flat.numel() - 1)
-        out[k0 : k0 + step] = ok & flat[lin]
+        out[k0 : k0 + step] = torch.where(ok, flat[lin], out[k0 : k0 + step])
     return out
 
 

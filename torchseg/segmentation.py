@@ -312,12 +312,13 @@ def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:
     if not pts:
         inits += _neighbour_motions(state, seg, frame)
     motion, score = estimate_motion(ref_pts, cur_pts, region, target, state.grid,
-                                    init=RigidMotion.stack(inits), config=motion_config)
+                                    init=RigidMotion.stack(inits), config=motion_config, ref_hull=state.ref_hull)
     present = int((~(torch.isnan(ref_pts).any(-1) | torch.isnan(cur_pts).any(-1))).sum()) if pts else 0
     if config.refine_motions == "always" or (config.refine_motions == "auto" and present < 3):
         own = _own_region(state, seg)
         if own is not None and own.shape[0] >= config.min_region_voxels:
-            motion, score = refine_motion(own, target, state.grid, motion, config=motion_config)
+            motion, score = refine_motion(own, target, state.grid, motion, config=motion_config,
+                                          ref_hull=state.ref_hull, ref_points=ref_pts, cur_points=cur_pts)
     seg.motions[frame] = motion
     seg.scores[frame] = float(score)
     state.consistency.pop((seg.id, frame), None)

@@ -499,3 +499,23 @@ def _unravel(flat: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
     """Flat indices (n,) into a C-ordered (X, Y, Z) array -> indices (n, 3) long."""
     _, Y, Z = shape
     return torch.stack([flat // (Y * Z), (flat // Z) % Y, flat % Z], -1)
+
+
+def crop_to_occupied(grid: VoxelGrid, hulls: torch.Tensor, margin: int = 2) -> tuple[VoxelGrid, torch.Tensor]:
+    """The sub-grid holding every occupied voxel of hulls (F, X, Y, Z) plus ``margin`` voxels, and the hulls on it.
+
+    Every later stage costs less on the smaller grid and nothing changes: the voxels
+    dropped are empty in every frame, and off-grid counts as empty everywhere.
+    """
+    check_shape("hulls", hulls, (None, *grid.shape))
+    occupied = hulls.any(0)
+    if not bool(occupied.any()):
+        return grid, hulls
+    index = occupied.nonzero()
+    size = torch.tensor(grid.shape, device=index.device)
+    lo = (index.min(0).values - margin).clamp_min(0)
+    hi = torch.minimum(index.max(0).values + margin + 1, size)
+    lo_l, hi_l = lo.tolist(), hi.tolist()
+    origin = tuple(o + grid.voxel_size * i for o, i in zip(grid.origin, lo_l))
+    sub = VoxelGrid(origin, grid.voxel_size, tuple(h - l for l, h in zip(lo_l, hi_l)))
+    return sub, hulls[:, lo_l[0]:hi_l[0], lo_l[1]:hi_l[1], lo_l[2]:hi_l[2]].contiguous()

@@ -63,6 +63,7 @@ def run(scene: Scene, config: Config | None = None, progress: Progress | None = 
     with _timed(timings, "hull"):
         grid = hull.scene_grid(scene, config.hull)
         hulls = hull.visual_hulls(scene, grid, config.hull)  # (F, X, Y, Z)
+        grid, hulls = hull.crop_to_occupied(grid, hulls)
     progress("hull", 1, 1)
 
     with _timed(timings, "triangulation"):

@@ -57,8 +57,6 @@ class SegmentationConfig:
     """... and of at least this fraction of the reference hull"""
     max_new_segments: int = 8
     """at most this many segments are created from unclaimed volume over a run"""
-    depth_cap_voxels: int = 4
-    """resolution compares hull depths up to this many voxels (deeper counts as this deep)"""
     chunk_bytes: int = 256 * 2**20
     """memory budget (bytes) of the batched voxel-consistency test"""
 
@@ -68,7 +66,7 @@ class SegmentationConfig:
                               f"got {self.refine_motions!r}")
         if self.connectivity not in (6, 18, 26):
             raise ConfigError(f"segmentation.connectivity: expected one of (6, 18, 26), got {self.connectivity!r}")
-        for name in ("tolerance_voxels", "min_region_voxels", "max_new_segments", "depth_cap_voxels", "chunk_bytes"):
+        for name in ("tolerance_voxels", "min_region_voxels", "max_new_segments", "chunk_bytes"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ConfigError(f"segmentation.{name}: expected an integer >= 0, got {v!r}")
@@ -505,68 +503,40 @@ def _discover_segments(state, config, motion_config) -> None:
 def _resolve(state, vox_label, ids, config) -> tuple[torch.Tensor, torch.Tensor]:
     """Every hull voxel's most consistent segment and the margin it wins by.
 
-    Among the segments that claim a voxel (every segment, for an unclaimed one) the voxel
-    goes to the one whose motion best keeps its depth in the hull: the residual is the mean
-    over the segment's accepted folded frames of ``|D_k(M_s(k) v) - D_ref(v)|``, D the
-    hull's signed depth in voxels (capped at ``depth_cap_voxels``). A voxel moved by its
-    own segment's motion keeps its depth; a wrong motion takes it where the depth differs
-    or out of the hull. Near-ties go to the segment whose own voxels are nearest.
-    Confidence is the relative margin over the runner-up, ``(r2 - r1) / (r2 + r1)``.
+    Consistency = the fraction of the segment's accepted folded frames in which the voxel,
+    moved by the segment's motion, lands in the hull, plus 1 where the segment's mask
+    claims it (the masks add connectivity to the seeds). Ties, as near a joint where
+    two segments explain a voxel in every frame, go to the segment whose exclusive voxels
+    are nearest. Confidence: the consistency margin over the runner-up, or for a tie the
+    relative distance margin ``(d2 - d1) / (d2 + d1)``.
     """
     S, V = len(state.segments), vox_label.shape[0]
     dev = vox_label.device
     if S == 0:
         return torch.full((V,), OUTSIDE, dtype=torch.int16, device=dev), torch.zeros(V, device=dev)
-    cap = config.depth_cap_voxels
-    idx = state.hull_index
-    depth_ref = _depth(state.ref_hull, cap)[idx[:, 0], idx[:, 1], idx[:, 2]]  # (V,)
-    residual = torch.zeros(S, V, device=dev)
-    count = torch.zeros(S, 1, device=dev)
-    for frame in state.folded[1:]:  # a loop over frames; segments and voxels are batched
-        depth = _depth(state.hulls[frame], cap)
-        motions = RigidMotion.stack([seg.motions[frame] for seg in state.segments])
-        moved = sample_moved(depth, state.grid, state.hull_points, motions, fill=-float(cap),
-                             chunk_bytes=config.chunk_bytes)  # (S, V)
-        accepted = torch.tensor([[frame not in seg.skipped] for seg in state.segments], device=dev,
-                                dtype=residual.dtype)
-        residual += accepted * (moved - depth_ref).abs()
-        count += accepted
-    residual = residual / count.clamp_min(1)
-    candidates = state.masks | (state.claims == 0)[None]
-    distance = _distance_to_own(state, config) / state.grid.voxel_size  # (S, V) voxels
-    # a hundredth of a voxel of residual per voxel of distance: nearness only breaks near-ties
-    cost = torch.where(candidates, residual + 0.01 * distance.clamp_max(1e4), torch.full_like(residual, math.inf))
-    choice = cost.argmin(0)
-    resolved = ids[choice]
-    if S > 1:
-        two = torch.topk(cost, k=2, dim=0, largest=False).values
-        r1, r2 = two[0], two[1]
-        confidence = torch.where(torch.isfinite(r2), (r2 - r1) / (r2 + r1).clamp_min(1e-6), torch.ones_like(r1))
-    else:
-        confidence = torch.ones(V, device=dev)
-    return resolved, confidence.clamp(0, 1)
+    frames = state.folded[1:]
+    score = state.masks.float()
+    if frames:
+        rows = _consistent_rows(state, config).float()  # (S, T, V)
+        accepted = torch.tensor([[f not in seg.skipped for f in frames] for seg in state.segments],
+                                device=dev, dtype=rows.dtype)  # (S, T)
+        score = score + (rows * accepted[..., None]).sum(1) / accepted.sum(1, keepdim=True).clamp_min(1)
+    tied = score >= score.max(0).values - 1e-6  # (S, V)
+    distance = torch.where(tied, _distance_to_own(state), torch.full_like(score, math.inf))
+    resolved = ids[distance.argmin(0)]
+    if S == 1:
+        return resolved, torch.ones(V, device=dev)
+    top = torch.topk(score, k=2, dim=0).values
+    margin = (top[0] - top[1]).clamp(0, 1)
+    d = torch.sort(distance, dim=0).values
+    near = torch.where(torch.isfinite(d[1]), (d[1] - d[0]) / (d[1] + d[0]).clamp_min(1e-9), torch.ones_like(d[0]))
+    return resolved, torch.where(margin > 0, margin, near).clamp(0, 1)
 
 
-def _depth(hull: torch.Tensor, cap: int) -> torch.Tensor:
-    """Signed depth (X, Y, Z) float in voxels (chessboard metric): 1..cap inside the hull, -1..-cap outside."""
-    inside = hull.float()[None, None]
-    out = torch.zeros(hull.shape, device=hull.device)
-    eroded, dilated = inside, inside
-    for _ in range(cap):  # cap ~ 4 passes of a 3x3x3 pooling
-        out += eroded[0, 0] - (1 - dilated[0, 0])
-        eroded = -torch.nn.functional.max_pool3d(-eroded, 3, 1, 1)
-        dilated = torch.nn.functional.max_pool3d(dilated, 3, 1, 1)
-    return out
-
-
-def _distance_to_own(state, config) -> torch.Tensor:
-    """(S, V) distance (m) of every hull voxel to each segment's own voxels (inf if none).
-
-    A segment's own voxels are those it claims alone and its seeds (the voxels at its
-    observation points): a segment wedged between others keeps the region its points mark.
-    """
+def _distance_to_own(state) -> torch.Tensor:
+    """(S, V) distance (m) of every hull voxel to the voxels each segment claims alone (inf if none)."""
     S, V = len(state.segments), state.hull_points.shape[0]
-    own = (state.masks & (state.claims == 1)) | (_cores(state, config) & state.masks)
+    own = state.masks & (state.claims == 1)
     out = torch.full((S, V), math.inf, device=state.ref_hull.device, dtype=state.hull_points.dtype)
     out[own] = 0.0
     for s in range(S):  # a loop over segments; points are batched in chunks
@@ -608,12 +578,6 @@ def lands_inside(points: torch.Tensor, motions: RigidMotion, table: torch.Tensor
     shift = 1 if tolerance > 0 else 0
     rounding = torch.floor if tolerance > 0 else torch.round
     return _gather_moved(table, grid, points, motions, False, rounding, shift, chunk_bytes)
-
-
-def sample_moved(volume: torch.Tensor, grid: VoxelGrid, points: torch.Tensor, motions: RigidMotion,
-                 fill: float = 0.0, chunk_bytes: int = 256 * 2**20) -> torch.Tensor:
-    """(K, V): ``volume`` (X, Y, Z) at the nearest voxel of points (V, 3) moved by motions (K,); ``fill`` off the grid."""
-    return _gather_moved(volume, grid, points, motions, fill, torch.round, 0, chunk_bytes)
 
 
 def _gather_moved(table, grid, points, motions, fill, rounding, shift, chunk_bytes) -> torch.Tensor:

@@ -4,8 +4,14 @@ import pytest
 import torch
 
 from torchseg.errors import ShapeError
-from torchseg.motion import (RigidMotion, axis_angle_to_matrix, kabsch, matrix_to_axis_angle, motion_error,
-                             rotation_angle)
+from torchseg.motion import (
+    RigidMotion,
+    axis_angle_to_matrix,
+    kabsch,
+    matrix_to_axis_angle,
+    motion_error,
+    rotation_angle,
+)
 
 
 def _random_motions(n, generator, dtype=torch.float64):

@@ -8,11 +8,12 @@ overrides single values on top.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import tomllib
 
 from .clustering import ClusteringConfig
 from .errors import ConfigError

@@ -16,7 +16,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .. import config as config_module
 from ..evaluate import accuracy_table
@@ -130,9 +129,10 @@ def _write_all(result, root: Path, accuracy, progress) -> None:
     if out_cfg.report:
         from .report import write_report
 
+        table = None if accuracy is None else accuracy_table(accuracy)
         write_report(root / "report.html", summary=summary(result), history=list(result.history), motions=motions,
                      segment_ids=seg.segment_ids, timings=result.timings, images=images, joints=joints,
-                     accuracy=None if accuracy is None else accuracy_table(accuracy), names=names, centroids=result.kinematics.centroids.float())
+                     accuracy=table, names=names, centroids=result.kinematics.centroids.float())
         progress("report")
 
 

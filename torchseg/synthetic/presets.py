@@ -158,9 +158,8 @@ def humanoid(F: int = 11) -> Preset:
         segs.append(Segment(f"{side}_shin", capsule(0.42, 0.05, down), parent=th,
                             offset=np.array([0, 0, -0.40]), joint="hinge", axis=np.array(lateral), points=4))
     s = _ramp(F)
-    wave = np.sin(2 * np.pi * s)
     zero = np.zeros(F)
-    # every joint turns by 25 degrees or more over the sequence, so that noisy points still
+    # every joint turns by 30 degrees or more over the sequence, so that noisy points still
     # tell the segments apart (pair distances must change by well over the noise)
     poses = {
         "pelvis": _root(F, np.stack([zero, 0.06 * s, 0.96 + zero], -1), np.stack([zero, zero, np.deg2rad(30) * s], -1)),

@@ -29,6 +29,7 @@ anti-aliased (fractional) hulls the same searches reach about 0.1 degree.
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -516,9 +517,9 @@ class _Scorer:
                                      values[::stride])
         sigma = config.fine_blur_voxels
         if sigma > 0:
-            fine = OccupancyTarget(_blur(target.to(dtype), sigma), grid.origin, grid.voxel_size, dtype=dtype)
+            fine = OccupancyTarget(_blur(target, sigma, dtype), grid.origin, grid.voxel_size, dtype=dtype)
             if ref_hull is not None:
-                blurred = OccupancyTarget(_blur(ref_hull.to(device=target.device, dtype=dtype), sigma),
+                blurred = OccupancyTarget(_blur(ref_hull.to(target.device), sigma, dtype),
                                           grid.origin, grid.voxel_size, dtype=dtype)
                 values = blurred.sample(points, config.fine_mode)
             self.fine_region = fine.region(points, weights, values)
@@ -567,8 +568,28 @@ class _Scorer:
         return inits[int(self.fine(inits).argmax())]
 
 
-def _blur(occupancy: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Separable Gaussian blur (sigma in voxels) of an occupancy (X, Y, Z), zero outside the grid."""
+def _blur(occupancy: torch.Tensor, sigma: float, dtype: torch.dtype) -> torch.Tensor:
+    """Separable Gaussian blur (sigma in voxels) of an occupancy (X, Y, Z) in ``dtype``, zero outside the grid.
+
+    A search blurs the same hulls again and again (every segment, every frame): the last
+    few results are kept, keyed by the very tensor object and its version counter.
+    """
+    key = (id(occupancy), occupancy._version, float(sigma), dtype)
+    hit = _BLURRED.get(key)
+    if hit is not None and hit[0]() is occupancy:
+        return hit[1]
+    out = _blur_uncached(occupancy.to(dtype), sigma)
+    if len(_BLURRED) >= _BLUR_CACHE_SIZE:
+        _BLURRED.pop(next(iter(_BLURRED)))
+    _BLURRED[key] = (weakref.ref(occupancy), out)
+    return out
+
+
+_BLUR_CACHE_SIZE = 16
+_BLURRED: dict = {}
+
+
+def _blur_uncached(occupancy: torch.Tensor, sigma: float) -> torch.Tensor:
     r = max(1, int(math.ceil(3 * sigma)))
     x = torch.arange(-r, r + 1, device=occupancy.device, dtype=occupancy.dtype)
     g = torch.exp(-x.square() / (2 * sigma**2))
@@ -611,11 +632,15 @@ def _band(region, grid: VoxelGrid, ref_hull, config: MotionSearchConfig, weights
     r = config.shell_voxels
     if r == 0 or V == 0:
         return region, weights, values
-    mask = torch.zeros(grid.shape, dtype=torch.bool, device=device)
-    mask[idx.unbind(-1)] = True
+    # the shell lies within r voxels of the region: dilate inside the region's box grown by r only
+    lo = (idx.min(0).values - r).clamp_min(0)
+    hi = torch.minimum(idx.max(0).values + r + 1, size)
+    (x0, y0, z0), (x1, y1, z1) = lo.tolist(), hi.tolist()
+    mask = torch.zeros((x1 - x0, y1 - y0, z1 - z0), dtype=torch.bool, device=device)
+    mask[(idx - lo).unbind(-1)] = True
     grown = F.max_pool3d(mask[None, None].to(dtype), 2 * r + 1, 1, r)[0, 0] > 0
-    shell = grown & ~mask & ~occupied
-    shell_idx = shell.nonzero()
+    shell = grown & ~mask & ~occupied[x0:x1, y0:y1, z0:z1]
+    shell_idx = shell.nonzero() + lo
     shell_points = grid.index_to_world(shell_idx.to(dtype))
     shell_values = torch.zeros(shell_points.shape[0], device=device, dtype=dtype)
     if ref_hull.is_floating_point():

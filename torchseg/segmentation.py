@@ -88,6 +88,8 @@ class Segment:
     scores: dict[int, float] = field(default_factory=dict)
     skipped: set[int] = field(default_factory=set)
     """folded frames whose motion this segment's core rejected"""
+    core: torch.Tensor | None = None
+    """(V,) bool: the hull voxels at its points (or its origin region), which seed its mask"""
     origin: torch.Tensor | None = None
     """(V,) bool over the reference hull voxels: the unclaimed region a point-less segment was found as"""
 
@@ -413,15 +415,17 @@ def _cores(state, config) -> torch.Tensor:
     out = torch.zeros(len(state.segments), V, dtype=torch.bool, device=state.ref_hull.device)
     radius = config.seed_radius_voxels * state.grid.voxel_size
     for s, seg in enumerate(state.segments):
-        if seg.points:
+        if seg.core is None and seg.points:  # the points do not move at the reference frame: once
             pts = state.tracks.points[state.reference_frame, list(seg.points)]
-            out[s] = region_near_points(state.hull_points, pts, radius)
-            if not bool(out[s].any()):  # points off the hull (noise): the nearest voxels seed
+            seg.core = region_near_points(state.hull_points, pts, radius)
+            if not bool(seg.core.any()):  # points off the hull (noise): the nearest voxels seed
                 p = pts[~torch.isnan(pts).any(-1)]
                 if p.shape[0]:
-                    out[s, torch.cdist(p, state.hull_points).argmin(1)] = True
-        elif seg.origin is not None:
-            out[s] = seg.origin
+                    seg.core[torch.cdist(p, state.hull_points).argmin(1)] = True
+        elif seg.core is None and seg.origin is not None:
+            seg.core = seg.origin
+        if seg.core is not None:
+            out[s] = seg.core
     return out
 
 
@@ -539,8 +543,14 @@ def _distance_to_own(state) -> torch.Tensor:
     own = state.masks & (state.claims == 1)
     out = torch.full((S, V), math.inf, device=state.ref_hull.device, dtype=state.hull_points.dtype)
     out[own] = 0.0
+    # the nearest own voxel of an outside voxel is on the own region's surface: only those are sources
+    vol = torch.zeros(S, *state.grid.shape, device=own.device)
+    idx = state.hull_index
+    vol[:, idx[:, 0], idx[:, 1], idx[:, 2]] = own.float()
+    interior = -torch.nn.functional.max_pool3d(-vol[:, None], 3, 1, 1)[:, 0] > 0
+    surface = own & ~interior[:, idx[:, 0], idx[:, 1], idx[:, 2]]
     for s in range(S):  # a loop over segments; points are batched in chunks
-        src = state.hull_points[own[s]]
+        src = state.hull_points[surface[s]]
         need = ~own[s]
         if src.shape[0] == 0 or not bool(need.any()):
             continue

@@ -3,10 +3,21 @@ import math
 
 import numpy as np
 import pytest
+import scipy.linalg
+import scipy.stats
 import torch
 from scipy.sparse.csgraph import connected_components
 
-from torchseg.clustering import ClusteringConfig, PointClusters, cluster_points, update_clusters
+from torchseg.clustering import (
+    ClusteringConfig,
+    PointClusters,
+    _chi2_quantile_table,
+    _fit_scores,
+    _gls_score,
+    _Series,
+    cluster_points,
+    update_clusters,
+)
 from torchseg.errors import ConfigError, ShapeError
 from torchseg.evaluate import adjusted_rand_index
 from torchseg.motion import axis_angle_to_matrix
@@ -45,25 +56,29 @@ def refines(old, new):
     return True
 
 
-def numpy_ratios(X, present, sigma, order, config):
-    """The pair evidence by the slow obvious loop over pairs and frames."""
+def numpy_ratios(X, present, cov, order, config):
+    """The pair evidence by the slow obvious loop over pairs and frames (scipy's chi-square quantiles)."""
     N = X.shape[1]
+    tail = math.erfc(config.threshold_sigmas / math.sqrt(2))
+    floor_var = config.floor_m**2 / (2 * config.threshold_sigmas**2)
     ratio = np.full((N, N), np.nan)
     for i in range(N):
         for j in range(N):
             if i == j:
                 continue
-            anchor = None
+            d, w = [], []
             for f in order:
                 if not (present[f, i] and present[f, j]):
                     continue
-                d = np.linalg.norm(X[f, i] - X[f, j])
-                var = sigma[f, i] ** 2 + sigma[f, j] ** 2
-                if anchor is None:
-                    anchor = (d, var)
+                diff = X[f, i] - X[f, j]
+                u = diff / np.linalg.norm(diff)
+                d.append(np.linalg.norm(diff))
+                w.append(1 / (u @ (cov[f, i] + cov[f, j]) @ u + floor_var))
+                if len(d) < 2:
                     continue
-                thr = max(config.floor_m, config.threshold_sigmas * math.sqrt(var + anchor[1]))
-                q = abs(d - anchor[0]) / thr
+                dd, ww = np.array(d), np.array(w)
+                chi2 = (ww * (dd - (ww * dd).sum() / ww.sum()) ** 2).sum()
+                q = np.sqrt(chi2 / scipy.stats.chi2.isf(tail, len(d) - 1))
                 ratio[i, j] = q if np.isnan(ratio[i, j]) else max(ratio[i, j], q)
     return ratio
 
@@ -82,6 +97,14 @@ def test_two_rigid_sets(device):
     assert not res.ambiguous.any()
 
 
+def random_covariances(shape, g, low=0.0003, high=0.003):
+    """Random anisotropic covariances (*shape, 3, 3): standard deviations in [low, high] (m) along random axes."""
+    A = torch.randn(*shape, 3, 3, generator=g, dtype=torch.float64)
+    Q, _ = torch.linalg.qr(A)
+    sd = low + (high - low) * torch.rand(*shape, 3, generator=g, dtype=torch.float64)
+    return Q @ torch.diag_embed(sd.square()) @ Q.transpose(-1, -2)
+
+
 def test_pair_evidence_matches_a_loop_over_pairs():
     X, _ = hinge(F=6, noise=0.001, seed=1)
     g = torch.Generator().manual_seed(2)
@@ -92,26 +115,150 @@ def test_pair_evidence_matches_a_loop_over_pairs():
     present[4, 5] = True  # seen once: no comparison
     X = torch.where(present[..., None], X, float("nan"))
     sigma = 0.0005 + 0.002 * torch.rand(6, 12, generator=g, dtype=torch.float64)
-    tracks = tracks_from_points3d(X, sigma=sigma)
     config = ClusteringConfig(threshold_sigmas=3.0, floor_m=0.002)
     order = [2, 0, 5, 1, 3, 4]
-    res = cluster_points(tracks, frames=order[1:], reference_frame=order[0], config=config)
-    ref = numpy_ratios(X.numpy(), present.numpy(), sigma.numpy(), order, config)
-    np.testing.assert_allclose(res.ratio.numpy(), ref, rtol=1e-10, equal_nan=True)
-    assert res.labels[0] == -1 and res.labels[5] >= 0  # never seen; seen once, with others
-    # every member pair of a cluster stays rigid; the evidence recomputed per frame agrees
-    for s, members in enumerate(res.clusters):
-        m = list(members)
-        assert np.nan_to_num(ref[np.ix_(m, m)], nan=0).max() <= 1
-        for k, f in enumerate(res.frames):
-            seen = [i for i in m if present[f, i]]
-            assert res.members_present[s, k] == len(seen)
-            devs = [abs(np.linalg.norm(X[f, i] - X[f, j]).item() - res.anchor[i, j].item())
-                    for i in seen for j in seen if i < j]
-            if devs:
-                assert res.max_deviation[s, k].item() == pytest.approx(max(devs), abs=1e-12)
-            else:
-                assert math.isnan(res.max_deviation[s, k].item())
+    isotropic = tracks_from_points3d(X, sigma=sigma)
+    cov = random_covariances((6, 12), g)
+    anisotropic = dataclasses.replace(isotropic, covariance=torch.where(present[..., None, None], cov, float("nan")))
+    for tracks in (isotropic, anisotropic):
+        res = cluster_points(tracks, frames=order[1:], reference_frame=order[0], config=config)
+        ref = numpy_ratios(X.numpy(), present.numpy(), tracks.covariances().numpy(), order, config)
+        np.testing.assert_allclose(res.ratio.numpy(), ref, rtol=1e-9, equal_nan=True)
+        assert res.labels[0] == -1  # never seen
+        # every member pair of a cluster stays rigid; the evidence recomputed per frame agrees
+        for s, members in enumerate(res.clusters):
+            m = list(members)
+            assert np.nan_to_num(ref[np.ix_(m, m)], nan=0).max() <= 1
+            for k, f in enumerate(res.frames):
+                seen = [i for i in m if present[f, i]]
+                assert res.members_present[s, k] == len(seen)
+                devs = [abs(np.linalg.norm(X[f, i] - X[f, j]).item() - res.anchor[i, j].item())
+                        for i in seen for j in seen if i < j]
+                if devs:
+                    assert res.max_deviation[s, k].item() == pytest.approx(max(devs), abs=1e-12)
+                else:
+                    assert math.isnan(res.max_deviation[s, k].item())
+    assert not torch.allclose(res.ratio, cluster_points(isotropic, order[1:], order[0], config).ratio, equal_nan=True)
+
+
+def test_chi_square_quantiles_match_scipy():
+    for sigmas in (2.0, 4.0, 6.5):
+        q = _chi2_quantile_table(40, sigmas)
+        assert q[0] == math.inf and q[1].item() == pytest.approx(sigmas**2, rel=1e-12)  # 1 dof: the k-sigma test
+        ref = scipy.stats.chi2.isf(math.erfc(sigmas / math.sqrt(2)), np.arange(1, 41))
+        np.testing.assert_allclose(q[1:].numpy(), ref, rtol=1e-12)
+
+
+def test_evidence_accumulates_over_frames():
+    """A distance off by +-2 sigma in every frame: no frame pair is significant, the sequence is."""
+    F, s = 20, 0.001
+    X = torch.zeros(F, 3, 3, dtype=torch.float64)
+    X[:, 1, 0] = 0.3 + 4 * s * (torch.arange(F, dtype=torch.float64) % 2)  # point 1 jitters along the line to point 0
+    X[:, 2, 0] = -0.3  # point 2 stays put
+    per_point = s / math.sqrt(2)  # two points: distance variance s^2
+    config = ClusteringConfig(floor_m=1e-6)
+    early = cluster_points(tracks_from_points3d(X[:6], sigma=per_point), config=config)
+    assert early.clusters == ((0, 1, 2),)  # six frames are not enough evidence yet
+    # no pair of frames alone is significant: a change of 4 s against 4 sigma of sqrt(2) s
+    assert early.max_ratio[0].max().item() == pytest.approx(4 * s / (4 * math.sqrt(2) * s), rel=1e-5)
+    res = cluster_points(tracks_from_points3d(X, sigma=per_point), config=config)
+    chi2 = F * (2 * s) ** 2 / s**2
+    expected = math.sqrt(chi2 / scipy.stats.chi2.isf(math.erfc(4 / math.sqrt(2)), F - 1))
+    assert res.ratio[0, 1].item() == pytest.approx(expected, rel=1e-6) and expected > 1.2
+    assert res.ratio[0, 2].item() == pytest.approx(0.0, abs=1e-6)
+    assert res.clusters == ((0, 2), (1,))
+
+
+def test_distance_uncertainty_is_the_covariance_along_the_pair():
+    """Points uncertain sideways (5 mm) but not along their line (0.5 mm): a 6 mm change is significant."""
+    X = torch.zeros(4, 2, 3, dtype=torch.float64)
+    X[:, 1, 0] = 0.3 + 0.006 * torch.tensor([0.0, 1.0, 1.0, 0.0], dtype=torch.float64)
+    cov = torch.diag(torch.tensor([0.0005, 0.005, 0.005], dtype=torch.float64) ** 2).expand(4, 2, 3, 3)
+    worst = tracks_from_points3d(X, sigma=0.005)
+    config = ClusteringConfig(floor_m=1e-4)
+    along = cluster_points(dataclasses.replace(worst, covariance=cov.clone()), config=config)
+    assert along.ratio[0, 1].item() > 1 and len(along.clusters) == 2
+    assert cluster_points(worst, config=config).ratio[0, 1].item() < 0.2  # worst-direction sigma: 10x too large
+
+
+def numpy_gls(X, present, cov, p, members, floor_var):
+    """The fit of point p to members by the slow obvious route: per frame the full covariance of
+    p's distances to the members present, one stacked least-squares problem for the constants."""
+    rows, rhs, blocks = [], [], []
+    index = {a: k for k, a in enumerate(members)}
+    for f in range(X.shape[0]):
+        here = [a for a in members if present[f, p] and present[f, a]]
+        if not here:
+            continue
+        u = [(X[f, p] - X[f, a]) / np.linalg.norm(X[f, p] - X[f, a]) for a in here]
+        S = np.array([[u[i] @ cov[f, p] @ u[j] + (i == j) * (u[i] @ cov[f, a] @ u[i] + floor_var)
+                       for j in range(len(here))] for i, a in enumerate(here)])
+        for a in here:
+            row = np.zeros(len(members))
+            row[index[a]] = 1.0
+            rows.append(row)
+            rhs.append(np.linalg.norm(X[f, p] - X[f, a]))
+        blocks.append(S)
+    A, b = np.array(rows), np.array(rhs)
+    W = scipy.linalg.block_diag(*blocks)
+    used = A.any(0)
+    A = A[:, used]
+    Wi = np.linalg.inv(W)
+    level = np.linalg.solve(A.T @ Wi @ A, A.T @ Wi @ b)
+    r = b - A @ level
+    chi2, dof = r @ Wi @ r, len(b) - used.sum()
+    return (chi2 - dof) / math.sqrt(2 * dof)
+
+
+def test_fit_scores_match_a_stacked_least_squares_reference():
+    X, truth = hinge(F=7, noise=0.001, seed=11)
+    g = torch.Generator().manual_seed(12)
+    present = torch.rand(7, 12, generator=g) > 0.2
+    cov = random_covariances((7, 12), g)
+    tracks = dataclasses.replace(tracks_from_points3d(torch.where(present[..., None], X, float("nan")), sigma=0.001),
+                                 covariance=torch.where(present[..., None, None], cov, float("nan")))
+    config = ClusteringConfig()
+    series = _Series.of(tracks, range(7), config)
+    labels = truth.clone()
+    labels[[3, 9]] = 1 - labels[[3, 9]]  # two points on the wrong side: fits are scored against each set
+    fits = torch.ones(12, 2, dtype=torch.bool)
+    fits[0, 1] = False  # not a candidate: not scored
+    scores = _fit_scores(series, 7, labels, fits, config)
+    assert scores[0, 1] == math.inf
+    for p in range(12):
+        for c in range(2):
+            if not fits[p, c]:
+                continue
+            members = [a for a in range(12) if labels[a] == c and a != p]
+            ref = numpy_gls(X.numpy(), present.numpy(), cov.numpy(), p, members, config.floor_variance)
+            assert scores[p, c].item() == pytest.approx(ref, rel=1e-8, abs=1e-8)
+
+
+def test_fit_scores_are_calibrated_under_correlated_noise():
+    """Rigid sets with anisotropic noise: the score is ~N(0, 1). Summing the pair chi-squares as if
+    independent ignores the point's noise common to all its distances and spreads wider (measured:
+    sd 1.45 against 1.04), so weak points would look misfit by noise alone."""
+    T, m, F = 300, 5, 8  # trials, members, frames
+    g = torch.Generator().manual_seed(13)
+    base = torch.randn(T, m + 1, 3, generator=g, dtype=torch.float64) * 0.04
+    base[:, 0] += torch.tensor([0.3, 0.0, 0.0], dtype=torch.float64)  # p off to one side, as past a joint
+    cov = random_covariances((F, T * (m + 1)), g, low=0.0005, high=0.004)
+    noise = (torch.linalg.cholesky(cov) @ torch.randn(F, T * (m + 1), 3, 1, generator=g, dtype=torch.float64))[..., 0]
+    X = base.reshape(-1, 3) + noise  # (F, T * (m + 1), 3): every trial static, far from the others
+    X = X + 10.0 * torch.arange(T, dtype=torch.float64).repeat_interleave(m + 1)[:, None]
+    tracks = dataclasses.replace(tracks_from_points3d(X, sigma=0.001), covariance=cov)
+    config = ClusteringConfig(floor_m=1e-5)
+    series = _Series.of(tracks, range(F), config)
+    p = torch.arange(T) * (m + 1)
+    members = p[:, None] + torch.arange(1, m + 1)
+    z = _gls_score(series, F, p, members)
+    assert abs(z.mean().item()) < 0.25 and 0.75 < z.std().item() < 1.3
+    d, var, _ = series.pairs(slice(None), p[:, None].expand(-1, m), members)  # (F, T, m)
+    w = 1 / var
+    chi2 = (w * (d - (w * d).sum(0) / w.sum(0)).square()).sum((0, 2))
+    naive = (chi2 - m * (F - 1)) / math.sqrt(2 * m * (F - 1))
+    print(f"score mean {z.mean().item():.3f} sd {z.std().item():.3f}; independent-pairs sd {naive.std().item():.3f}")
+    assert naive.std().item() > 1.3
 
 
 def test_late_and_fleeting_points():
@@ -125,11 +272,33 @@ def test_late_and_fleeting_points():
     res = cluster_points(tracks, frames=[])
     for f in range(1, 8):
         res = update_clusters(res, tracks, f)
-        assert (res.labels[2] >= 0) == (f >= 3) and (res.labels[9] >= 0) == (f >= 4)
-    assert torch.equal(res.labels, batch.labels)
+        assert len(res.clusters) == 2
+        # one frame cannot tell which of the two segments a point moves with: undecided (-1) until a second
+        assert (res.labels[2] >= 0) == (f >= 4) and bool(res.ambiguous[2]) == (f == 3)
+        assert res.labels[9] == -1 and bool(res.ambiguous[9]) == (f >= 4)
+    assert torch.equal(res.labels, batch.labels) and torch.equal(res.ambiguous, batch.ambiguous)
     others = torch.tensor([i for i in range(12) if i != 9])
     assert adjusted_rand_index(res.labels[others], truth[others]) == 1.0  # point 2 placed by its evidence
-    assert res.ambiguous[9]  # one common frame: rigid so far with everything
+
+
+def test_point_seen_only_while_the_segments_are_in_one_pose_is_undecided():
+    """B turns away and back; a B point seen only in the first and last frames, where B is where it
+    started, is rigid with both segments and no evidence can say which: label -1, ambiguous."""
+    X, truth = hinge(F=6, noise=0.0005, seed=8)
+    angle = torch.tensor([0.0, 30.0, 60.0, 60.0, 30.0, 0.0], dtype=torch.float64).deg2rad()
+    R = axis_angle_to_matrix(angle[:, None] * torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    noise = 0.0005 * torch.randn(6, 6, 3, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
+    X[:, 6:] = X[0, 6:] @ R.transpose(-1, -2) + noise
+    present = torch.ones(6, 12, dtype=torch.bool)
+    present[1:5, 11] = False
+    tracks = tracks_from_points3d(torch.where(present[..., None], X, float("nan")), sigma=0.0005)
+    res = cluster_points(tracks)
+    assert res.labels[11] == -1 and res.ambiguous[11] and len(res.clusters) == 2
+    assert torch.nan_to_num(res.ratio[11], nan=0.0).max() <= 1  # rigid with everything it was seen with
+    assert adjusted_rand_index(res.labels[:11], truth[:11]) == 1.0
+    present[2, 11] = True  # one frame with the segments apart decides it
+    seen = cluster_points(tracks_from_points3d(torch.where(present[..., None], X, float("nan")), sigma=0.0005))
+    assert adjusted_rand_index(seen.labels, truth) == 1.0 and not seen.ambiguous[11]
 
 
 def test_point_near_a_joint_does_not_merge_the_segments():
@@ -211,10 +380,10 @@ def test_deterministic_and_order_free():
 def preset_tracks():
     cache = {}
 
-    def get(preset, **kw):
-        key = (preset, tuple(sorted(kw.items())))
+    def get(preset, size="small", **kw):
+        key = (preset, size, tuple(sorted(kw.items())))
         if key not in cache:
-            syn = make_scene(preset, "small", occlusion=True, **kw)
+            syn = make_scene(preset, size, occlusion=True, **kw)
             sc = syn.scene
             cache[key] = (triangulate(sc.cameras, sc.uv, sc.visible, point_ids=sc.point_ids), syn.truth)
         return cache[key]
@@ -239,23 +408,59 @@ def test_arms_at_half_a_pixel(preset_tracks, preset):
     assert adjusted_rand_index(res.labels, truth.point_segment) == 1.0
 
 
-def test_humanoid(preset_tracks):
-    """Noise-free: every point the evidence places is right. At the preset's 0.5 px some
-    segment pairs (pelvis/torso: 9.5 mm largest true distance change) move less than the
-    triangulation noise (27 mm at the small size), so ARI 1.0 is out of reach there."""
-    tracks, truth = preset_tracks("humanoid", noise_px=0.0)
-    res = cluster_points(tracks)
-    decided = ~res.ambiguous
-    assert adjusted_rand_index(res.labels[decided], truth.point_segment[decided]) == 1.0
-    assert adjusted_rand_index(res.labels, truth.point_segment) > 0.9
-    noisy, _ = preset_tracks("humanoid")
-    res = cluster_points(noisy)
-    ari = adjusted_rand_index(res.labels, truth.point_segment)
-    print(f"humanoid at the preset noise: ARI {ari:.3f}, {len(res.clusters)} clusters")
+UNDECIDABLE = 39
+"""The humanoid's point (left thigh) seen by two cameras only in frames 0 and 10, where the pelvis,
+both thighs and the left shin are in the same relative pose: no evidence can place it."""
+
+
+def _humanoid_checks(tracks, truth, res):
+    """What holds at every size and noise: 11 mutually rigid clusters, the undecidable point left out."""
+    seg = truth.point_segment
+    assert len(res.clusters) == len(truth.segment_names) == 11
     for members in res.clusters:
         inside = res.ratio[list(members)][:, list(members)]
         assert torch.nan_to_num(inside, nan=0.0).max() <= 1
-    assert ari > 0.2
+    assert tracks.present[:, UNDECIDABLE].nonzero().squeeze(1).tolist() == [0, 10]
+    d = (truth.points3d[:, UNDECIDABLE, None] - truth.points3d).norm(dim=-1)  # (F, N)
+    for name in ("pelvis", "right_thigh", "left_thigh", "left_shin"):
+        same = seg == truth.segment_names.index(name)
+        assert (d[10, same] - d[0, same]).abs().max() < 1e-6
+    assert (res.labels < 0).nonzero().squeeze(1).tolist() == [UNDECIDABLE] and res.ambiguous[UNDECIDABLE]
+    placed = res.labels >= 0
+    return adjusted_rand_index(res.labels[placed], seg[placed])
+
+
+@pytest.mark.parametrize("size", ["small", "full"])
+def test_humanoid_noise_free(preset_tracks, size):
+    tracks, truth = preset_tracks("humanoid", size, noise_px=0.0)
+    assert _humanoid_checks(tracks, truth, cluster_points(tracks)) == 1.0
+
+
+def test_humanoid_full_size_recovers_the_segments(preset_tracks):
+    """0.5 px, 12 cameras, occlusion on, 640x480: every placed point is on its true segment."""
+    tracks, truth = preset_tracks("humanoid", "full")
+    res = cluster_points(tracks)
+    assert _humanoid_checks(tracks, truth, res) == 1.0
+    one_by_one = cluster_points(tracks, frames=[])
+    for f in range(1, tracks.frames):  # as the pipeline folds the frames
+        one_by_one = update_clusters(one_by_one, tracks, f)
+    assert one_by_one.clusters == res.clusters
+
+
+def test_humanoid_small_size_is_noise_limited(preset_tracks):
+    """At 320x240 the 3-D noise doubles (distance sd ~4 mm) and a few points near a joint carry too
+    little evidence against the neighbouring segment: point 20 (right forearm, seen in 7 frames)
+    has a generalised least-squares noncentrality of only 10 against the upper arm (its true
+    distances to the upper-arm points vary by ~3 sd over the whole sequence), so even an ideal
+    test misplaces such a point some 5-15 % of the time. Here (seed 0) it lands on the upper arm,
+    flagged ambiguous; every segment is still found and every other point is right (ARI 0.944)."""
+    tracks, truth = preset_tracks("humanoid", "small")
+    res = cluster_points(tracks)
+    ari = _humanoid_checks(tracks, truth, res)
+    seg = truth.point_segment
+    wrong = [i for c in res.clusters for i in c if seg[i] != torch.bincount(seg[list(c)]).argmax()]
+    assert len(wrong) <= 1 and res.ambiguous[wrong].all()  # misplaced only where rigid with both segments
+    assert ari > 0.94
 
 
 def test_bad_inputs_and_tiny_cases():
@@ -281,12 +486,19 @@ def test_bad_inputs_and_tiny_cases():
         update_clusters(res.labels, tracks, 2)
     bad = dataclasses.replace(tracks, points=tracks.points.clone())
     bad.points[1, 4, 0] = float("nan")
-    with pytest.raises(ShapeError, match="finite points and sigma >= 0 where present.*frame 1, point 4"):
+    with pytest.raises(ShapeError, match="finite points, sigma >= 0 and covariance where present.*frame 1, point 4"):
         cluster_points(bad)
+    bad = dataclasses.replace(tracks, covariance=tracks.covariances().clone())
+    bad.covariance[2, 7, 0, 1] = float("nan")
+    with pytest.raises(ShapeError, match="covariance where present.*frame 2, point 7"):
+        cluster_points(bad)
+    stale = dataclasses.replace(res, pair_frames=None)
+    with pytest.raises(ShapeError, match="clusters: expected the pair state"):
+        update_clusters(stale, tracks, 2)
     with pytest.raises(ConfigError, match="floor_m: expected a finite number > 0, got 0"):
         ClusteringConfig(floor_m=0)
-    with pytest.raises(ConfigError, match="threshold_sigmas"):
-        ClusteringConfig(threshold_sigmas=-1.0)
+    with pytest.raises(ConfigError, match="threshold_sigmas: expected a finite number > 0, got 0"):
+        ClusteringConfig(threshold_sigmas=0.0)
     with pytest.raises(ShapeError, match="point_ids: expected the tracks' point ids"):
         res.cluster_point_ids()
 

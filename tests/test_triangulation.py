@@ -132,6 +132,28 @@ def test_accuracy_at_half_a_pixel():
     z = err / tracks.sigma
     assert (z > 4.5).float().mean().item() < 0.01
     assert 0.8 < z.median().item() < 2.0
+    # the covariance is the error's: e^T Sigma^-1 e is chi-square with 3 degrees of freedom
+    cov = tracks.covariance.double()
+    assert torch.allclose(cov, cov.transpose(-1, -2), atol=1e-12)
+    assert torch.allclose(torch.linalg.eigvalsh(cov)[..., -1].sqrt(), tracks.sigma.double(), rtol=1e-4)
+    e = (tracks.points - X).double()
+    m = torch.einsum("fni,fnij,fnj->fn", e, torch.linalg.inv(cov), e)
+    print(f"Mahalanobis^2 mean {m.mean().item():.3f} (3), median {m.median().item():.3f} (2.366)")
+    assert 2.7 < m.mean().item() < 3.35 and 2.15 < m.median().item() < 2.65  # 3.22, 2.52 measured (1000 points)
+
+
+@pytest.mark.parametrize("views", [2, 3, 8])
+def test_noise_estimate_is_unbiased_however_many_views(views):
+    """Studentised residuals: with two views a point leaves one residual degree of freedom of four
+    components; the mean-leverage rescaling that ignores this read 0.34 px for 0.5 px."""
+    cams = ring(C=8)
+    X = cloud(2, 1500, seed=21)
+    uv, visible = observe(cams, X, noise_px=0.5, seed=22)
+    g = torch.Generator().manual_seed(23)
+    keep = torch.rand(visible.shape, generator=g).argsort(1) < views  # (F, C, N): exactly `views` cameras
+    tracks = triangulate(cams, uv, visible & keep)
+    assert tracks.views.sum(1).eq(views).all()
+    assert abs(tracks.pixel_noise_px - 0.5) < 0.015
 
 
 def test_wrong_click_is_dropped_and_point_retriangulated(device):
@@ -258,7 +280,7 @@ def test_small_chunks_give_the_same_result():
     uv[2, 4, 9, 1] += 30.0
     full = triangulate(cams, uv, visible)
     chunked = triangulate(cams, uv, visible, TriangulationConfig(chunk_bytes=1))
-    for field in ("points", "present", "views", "dropped", "reprojection_error", "sigma"):
+    for field in ("points", "present", "views", "dropped", "reprojection_error", "sigma", "covariance"):
         a, b = getattr(full, field), getattr(chunked, field)
         assert torch.allclose(a.double(), b.double(), atol=1e-10, equal_nan=True), field
 
@@ -279,6 +301,10 @@ def test_tracks_from_points3d_and_scene_tracks():
     assert tracks.present.sum().item() == 11 and not tracks.present[1, 2]
     assert tracks.views.shape == (3, 0, 4) and torch.isnan(tracks.reprojection_error).all()
     assert tracks.sigma[0, 0].item() == 0.002 and torch.isnan(tracks.sigma[1, 2])
+    assert torch.equal(tracks.covariance[0, 0], 0.002**2 * torch.eye(3, dtype=torch.float64))
+    assert torch.isnan(tracks.covariance[1, 2]).all()
+    assert tracks.covariances() is tracks.covariance
+    assert torch.equal(dataclasses.replace(tracks, covariance=None).covariances()[0, 3], tracks.covariance[0, 3])
     per_point = tracks_from_points3d(X, sigma=torch.full((3, 4), 0.001, dtype=torch.float64))
     assert per_point.sigma[2, 3].item() == 0.001
     partial = X.clone()
@@ -307,6 +333,9 @@ def test_tracks_to_device_and_checks(device):
         dataclasses.replace(tracks, present=tracks.present.float())
     with pytest.raises(ShapeError, match=r"sigma: expected shape \(2, 3\)"):
         dataclasses.replace(tracks, sigma=tracks.sigma[:1])
+    assert tracks.covariance.device.type == device.type and tracks.covariance.dtype == torch.float32
+    with pytest.raises(ShapeError, match=r"covariance: expected shape \(2, 3, 3, 3\)"):
+        dataclasses.replace(tracks, covariance=tracks.covariance[..., 0])
     assert isinstance(tracks, Tracks)
 
 

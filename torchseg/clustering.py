@@ -1,45 +1,69 @@
 """Rigidity clusters of observation points, folded in frame by frame.
 
-Evidence. Every pair (i, j) has an *anchor*: its distance in the first folded frame
-where both are present (the reference frame when both are seen there). In every later
-folded frame where both are present the pair is *compared*: its deviation
-``|d_ij(t) - d_ij(anchor)|`` is divided by the pair's threshold
+Evidence. The distance d_ij(t) of a pair present together in folded frame t has the
+variance ``s_ij(t)^2 = u^T (Sigma_i(t) + Sigma_j(t)) u + floor_m^2 / (2 k^2)``: the 3-D
+covariances of the two points (``Tracks.covariances()``, from triangulation) projected
+on the unit vector u joining them (only that component changes a distance), plus a
+term for what the noise model misses, sized so that a change of ``floor_m`` between
+two noise-free frames is exactly at the threshold (k = ``threshold_sigmas``). A rigid
+pair has a constant distance, so over its n common frames
 
-    threshold = max(floor_m, threshold_sigmas * sqrt(s_i(t)^2 + s_j(t)^2 + s_i(a)^2 + s_j(a)^2))
+    chi2_ij = sum_t (d_ij(t) - dbar_ij)^2 / s_ij(t)^2,   dbar_ij the weighted mean,
 
-where s is ``Tracks.sigma``, the per-point 3-D standard deviation that triangulation
-derives from the measured reprojection residuals and the camera geometry (its worst
-direction, so the sum bounds the variance of the distance change). A pair's *ratio* is
-the largest of these quotients so far; the pair is rigid (compatible) while it is <= 1.
-A pair present together but not compared yet (one common frame) counts as rigid so far
-(ratio 0: no evidence against it); a pair never present together has no evidence at all
-and neither joins nor blocks a merge.
+is chi-square with n - 1 degrees of freedom. The pair's *ratio* is
+``sqrt(chi2_ij / q(n - 1))``, q the chi-square quantile at the two-sided tail
+probability of k standard deviations (for two frames: ``|d(t) - d(a)| / (k s)``, the
+k-sigma test on the change), maximised over the folded prefixes so that a pair once
+found non-rigid stays so. Evidence accumulates: a pair whose distance is off by 2-3
+sigma in many frames is non-rigid although no single frame is. The sums are kept
+relative to the pair's *anchor*, its distance in the first folded frame with both
+present (float32 accuracy). A pair present together in one frame only counts as rigid
+so far (ratio 0); a pair never present together has no evidence at all and neither
+joins nor blocks a merge.
 
 Clusters. A cluster is a set of *mutually* rigid points (every pair inside it that was
-present together has ratio <= 1). The partition is built by complete linkage on the
-ratios, cut at 1: the two groups whose worst pair is the most rigid merge first, and
-only while that worst pair stays rigid. Unlike single linkage, a point near a joint,
-rigid with both segments, cannot chain them together; and because the tightest pairs
-merge first, such a point joins the points it moves with most closely (it is flagged
-``ambiguous``). Ties go to the lowest point index, so the result is deterministic.
+present together has ratio <= 1), and the partition is maximal: any two clusters hold
+a non-rigid pair (or were never seen together). It is built in three steps.
 
-Sequence. The reference frame alone gives one cluster of all points present in it;
-every later frame can only add evidence, and a pair found non-rigid stays non-rigid, so
-two points once separated never share a cluster again and two clusters never merge
-back (between any two clusters complete linkage left a non-rigid pair, or no pair ever
-seen together). The partition is recomputed from all the evidence whenever a frame
-brings a decision (a pair newly non-rigid, points present together or compared for the
-first time) and kept unchanged otherwise, so it stops changing once the motion has
-separated the segments. While evidence is partial, a point rigid with two groups may
-move between them. ``refine_only=True`` instead only ever splits the clusters it has
-(each frame re-partitions just the clusters holding a non-rigid pair; new points join
-with the existing clusters held fixed): a strict refinement sequence, but it commits
+1. Complete linkage on the ratios, cut at 1: the two groups whose worst pair is the
+   most rigid merge first, and only while that worst pair stays rigid. Unlike single
+   linkage, a point near a joint, rigid with both segments, cannot chain them.
+2. Placement of the points rigid with several clusters (*ambiguous*: near a joint, or
+   on a segment that moves little relative to its neighbour): linkage order alone
+   places them by their single worst pair, so each is moved to the cluster it fits
+   best as a whole. The fit of point p to cluster C is the generalised least-squares
+   chi-square of "p's distances to all members of C are constant": the distances
+   share p's noise, so per frame their covariance is ``U Sigma_p U^T + diag(s_c^2)``
+   (U the unit vectors to the members), not diagonal; it is scored as
+   ``(chi2 - dof) / sqrt(2 dof)``. Each round, first the fewest clusters: the smallest
+   cluster whose every member fits another cluster is dissolved into those (a few
+   points tied together only by their own weak pairs explain nothing); else every
+   cluster takes at most its best gaining newcomer (so clusters stay mutually rigid).
+   Then clusters whose union has become mutually rigid merge; rounds repeat until
+   nothing moves.
+3. Undecided points: a point seen in only some folded frames may have no evidence that
+   can choose between its candidate clusters. If two of them did not move apart in
+   the frames where the point is present (no pair between them is non-rigid over
+   those frames alone), it gets label -1 and stays ``ambiguous``. A point present in
+   every folded frame can only be undecided between clusters never seen together.
+
+Sequence. The reference frame alone gives one cluster of all points present in it.
+The partition is recomputed from all the evidence whenever a frame brings a decision
+(a pair newly non-rigid, points present together or compared for the first time, or
+an undecided point seen again) and kept unchanged otherwise, so it stops changing once
+the motion has separated the segments. Non-rigid pairs stay non-rigid, so two points
+once separated by a pair test never share a cluster again, but a point rigid with two
+groups may move between them while the evidence grows. ``refine_only=True`` instead
+only ever splits the clusters it has (each frame re-partitions just the clusters
+holding a non-rigid pair by complete linkage; new points join with the existing
+clusters held fixed; no placement step): a strict refinement sequence, but it commits
 ambiguous points early and, under pixel noise, keeps those mistakes (see the tests).
 Points never present together with another point in a folded frame have label -1.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import operator
 from collections.abc import Iterable, Sequence
@@ -56,41 +80,52 @@ class ClusteringConfig:
     """Tunables of the rigidity clustering stage."""
 
     threshold_sigmas: float = 4.0
-    """a pair stays rigid while its distance change is within this many standard deviations"""
+    """a pair is non-rigid once its distances vary more than noise would at this many sigma (chi-square, all frames)"""
     floor_m: float = 0.004
-    """smallest pair threshold (m): covers what the noise model misses (calibration, rounding)"""
+    """change (m) between two frames that flags a pair of noise-free points: covers what the noise model misses"""
     refine_only: bool = False
     """True: each frame only splits existing clusters (strict refinement, fragile under noise)"""
     chunk_bytes: int = 256 * 2**20
     """memory budget (bytes) of the (frames, N, N) pair intermediates of one chunk of frames"""
 
     def __post_init__(self):
-        if not (self.threshold_sigmas >= 0 and math.isfinite(self.threshold_sigmas)):
-            raise ConfigError(f"threshold_sigmas: expected a finite number >= 0, got {self.threshold_sigmas}")
+        if not (self.threshold_sigmas > 0 and math.isfinite(self.threshold_sigmas)):
+            raise ConfigError(f"threshold_sigmas: expected a finite number > 0, got {self.threshold_sigmas}")
         if not (self.floor_m > 0 and math.isfinite(self.floor_m)):
             raise ConfigError(f"floor_m: expected a finite number > 0, got {self.floor_m}")
         if self.chunk_bytes < 1:
             raise ConfigError(f"chunk_bytes: expected a positive integer, got {self.chunk_bytes}")
+
+    @property
+    def floor_variance(self) -> float:
+        """The variance (m^2) added to every distance for what the noise model misses."""
+        return self.floor_m**2 / (2 * self.threshold_sigmas**2)
 
 
 @dataclass(frozen=True)
 class PointClusters:
     """Rigidity clusters of N points after folding k frames (``frames[0]`` is the reference).
 
-    - ``labels`` (N,) long: cluster index, -1 for a point never present with another.
-    - ``ambiguous`` (N,) bool: points also rigid with every compared member of another
-      cluster (near a joint, or seen too little): the evidence does not decide, the label
-      is the closer fit.
+    - ``labels`` (N,) long: cluster index; -1 for a point never present with another, or
+      undecided (its candidate clusters did not move apart while it was seen).
+    - ``ambiguous`` (N,) bool: points rigid with every compared member of a cluster other
+      than their own (near a joint, or seen too little): the label is the better fit;
+      undecided points (label -1) are ambiguous too.
     - ``clusters`` (S,) tuples of point indices, ascending; clusters ordered by first index.
     - ``parents`` (S,): index of the cluster (in the input of the update that made this
       result) most of its points came from, -1 for a cluster of newly compared points.
     - Evidence per cluster and folded frame: ``max_deviation`` (S, k) m, the largest
       ``|d(t) - d(anchor)|`` over member pairs present in frame t (NaN: no such pair);
-      ``max_ratio`` (S, k), the same pairs' largest deviation / threshold (<= 1);
+      ``max_ratio`` (S, k), the same pairs' largest ``|d(t) - d(anchor)| / (k s)`` with
+      s^2 the summed distance variance of the two frames (the two-frame test; the
+      rigidity test accumulates all frames, so a single frame may exceed 1);
       ``members_present`` (S, k) long.
-    - Pair state (N, N), for further updates: ``anchor`` distance and ``anchor_var``
-      (summed sigma^2 at the anchor) NaN where never present together, ``ratio`` the
-      largest deviation / threshold so far, NaN where never compared.
+    - Pair state (N, N), for further updates: ``anchor`` distance and ``anchor_var`` (its
+      variance s^2) NaN where never present together; ``pair_frames`` the folded frames
+      with both present; ``pair_weight`` sum of 1 / s^2, ``pair_offset`` sum of
+      (d - anchor) / s^2, ``pair_square`` sum of (d - anchor)^2 / s^2 over them (0 where
+      never together); ``ratio`` the rigidity statistic (largest
+      ``sqrt(chi2 / q(n - 1))`` so far), NaN where never compared.
     """
 
     labels: torch.Tensor
@@ -105,6 +140,10 @@ class PointClusters:
     anchor_var: torch.Tensor
     ratio: torch.Tensor
     point_ids: tuple[str, ...] | None = None
+    pair_frames: torch.Tensor | None = None
+    pair_weight: torch.Tensor | None = None
+    pair_offset: torch.Tensor | None = None
+    pair_square: torch.Tensor | None = None
 
     @property
     def reference_frame(self) -> int:
@@ -121,8 +160,9 @@ class PointClusters:
         return tuple(tuple(self.point_ids[i] for i in c) for c in self.clusters)
 
     def to(self, device) -> PointClusters:
-        moved = {k: getattr(self, k).to(device) for k in (
-            "labels", "ambiguous", "max_deviation", "max_ratio", "members_present", "anchor", "anchor_var", "ratio")}
+        names = ("labels", "ambiguous", "max_deviation", "max_ratio", "members_present", "anchor", "anchor_var",
+                 "ratio", "pair_frames", "pair_weight", "pair_offset", "pair_square")
+        moved = {k: getattr(self, k).to(device) for k in names if getattr(self, k) is not None}
         return replace(self, **moved)
 
 
@@ -145,12 +185,15 @@ def cluster_points(
         frames = [f for f in range(F) if f != reference_frame]
     dev, dt = tracks.device, tracks.points.dtype
     nan = torch.full((N, N), float("nan"), device=dev, dtype=dt)
+    zero = torch.zeros(N, N, device=dev, dtype=dt)
     empty = PointClusters(
         labels=torch.full((N,), -1, dtype=torch.long, device=dev),
         ambiguous=torch.zeros(N, dtype=torch.bool, device=dev), clusters=(), parents=(), frames=(),
         max_deviation=torch.zeros(0, 0, device=dev, dtype=dt), max_ratio=torch.zeros(0, 0, device=dev, dtype=dt),
         members_present=torch.zeros(0, 0, dtype=torch.long, device=dev),
         anchor=nan, anchor_var=nan.clone(), ratio=nan.clone(), point_ids=tracks.point_ids,
+        pair_frames=torch.zeros(N, N, dtype=torch.long, device=dev), pair_weight=zero,
+        pair_offset=zero.clone(), pair_square=zero.clone(),
     )
     return update_clusters(empty, tracks, [reference_frame, *frames], config)
 
@@ -173,38 +216,45 @@ def update_clusters(
     F, N = tracks.frames, tracks.num_points
     if clusters.num_points != N:
         raise ShapeError(f"tracks: expected {clusters.num_points} points like the clusters, got {N}")
+    if clusters.pair_frames is None:
+        raise ShapeError("clusters: expected the pair state (pair_frames, ...) of cluster_points, got None")
     frames = [_frame("frames", f, F) for f in (frames if isinstance(frames, Iterable) else [frames])]
     seen = set(clusters.frames)
     for f in frames:
         if f in seen:
             raise ShapeError(f"frames: expected frames not folded yet, got {f} twice (folded: {clusters.frames})")
         seen.add(f)
-    dev = tracks.device
+    dev, dt = tracks.device, tracks.points.dtype
     labels = clusters.labels.to(dev)
-    anchor, anchor_var, ratio = (getattr(clusters, k).to(dev, tracks.points.dtype)
-                                 for k in ("anchor", "anchor_var", "ratio"))
+    state = _PairState(*(getattr(clusters, k).to(dev, dt if k != "pair_frames" else None) for k in _PairState.FIELDS))
+    all_frames = (*clusters.frames, *frames)
+    series = _Series.of(tracks, all_frames, config)
+    quantiles = _chi2_quantiles(len(all_frames), config.threshold_sigmas, dev, dt)
 
-    per_frame = max(1, config.chunk_bytes // max(1, 16 * N * N * tracks.points.element_size()))
-    link = _link(ratio, torch.isfinite(anchor))
+    undecided = clusters.ambiguous.to(dev) & (labels < 0)
+    per_frame = max(1, config.chunk_bytes // max(1, 48 * N * N * tracks.points.element_size()))
+    ratio = state.ratio
+    link = _link(ratio, torch.isfinite(state.anchor))
+    done = len(clusters.frames)
     for s in range(0, len(frames), per_frame):
         chunk = frames[s : s + per_frame]
-        anchor, anchor_var, ratios, together = _fold(tracks, chunk, anchor, anchor_var, ratio, config)
+        state, ratios, together = _fold(series, done, len(chunk), state, quantiles, config)
         for t in range(len(chunk)):  # the partition follows the evidence frame by frame
             before, ratio = (ratio, link), ratios[t]
             link = _link(ratio, together[t])
             if config.refine_only:
                 labels = _enter(_split(labels, link), link)
-            elif _decides(*before, ratio, link):
-                labels = _regroup(link)
+            elif _decides(*before, ratio, link) or bool((undecided & series.present[done + t]).any()):
+                labels, undecided = _partition(link, series, done + t + 1, quantiles, config)
+        done += len(chunk)
         del ratios, together
 
     groups, labels = _canonical(labels)
     prev = clusters.labels.to(dev)
     parents = tuple(_majority(prev[list(g)]) for g in groups)
-    all_frames = (*clusters.frames, *frames)
     old = {g: i for i, g in enumerate(clusters.clusters)}
     S, k = len(groups), len(all_frames)
-    max_dev = torch.full((S, k), float("nan"), device=dev, dtype=tracks.points.dtype)
+    max_dev = torch.full((S, k), float("nan"), device=dev, dtype=dt)
     max_ratio = torch.full_like(max_dev, float("nan"))
     present = torch.zeros(S, k, dtype=torch.long, device=dev)
     kept = [s for s, g in enumerate(groups) if g in old]
@@ -213,22 +263,25 @@ def update_clusters(
         src = torch.tensor([old[groups[s]] for s in kept], device=dev)
         dst = torch.tensor(kept, device=dev)
         k0 = len(clusters.frames)
-        max_dev[dst, :k0] = clusters.max_deviation.to(dev, max_dev.dtype)[src]
-        max_ratio[dst, :k0] = clusters.max_ratio.to(dev, max_dev.dtype)[src]
+        max_dev[dst, :k0] = clusters.max_deviation.to(dev, dt)[src]
+        max_ratio[dst, :k0] = clusters.max_ratio.to(dev, dt)[src]
         present[dst, :k0] = clusters.members_present.to(dev)[src]
     for rows, cols in ((kept, list(range(len(clusters.frames), k))), (fresh, list(range(k)))):
         for s in range(0, len(cols) if rows else 0, per_frame):
             part = cols[s : s + per_frame]
-            ev = _evidence(tracks, [all_frames[c] for c in part], [groups[g] for g in rows], anchor, anchor_var,
-                           config)
+            ev = _evidence(series, part, [groups[g] for g in rows], state, config)
             r = torch.tensor(rows, device=dev)[:, None]
             c = torch.tensor(part, device=dev)[None, :]
             max_dev[r, c], max_ratio[r, c], present[r, c] = ev
+    fits = _fits(link, labels)
+    own = labels[:, None] == torch.arange(fits.shape[1], device=dev)
+    ambiguous = ((fits & ~own).any(1) & (labels >= 0)) | (undecided & (labels < 0))
     return PointClusters(
-        labels=labels, ambiguous=_ambiguous(link, labels) & (labels >= 0), clusters=groups, parents=parents,
-        frames=all_frames, max_deviation=max_dev,
-        max_ratio=max_ratio, members_present=present, anchor=anchor, anchor_var=anchor_var, ratio=ratio,
-        point_ids=tracks.point_ids,
+        labels=labels, ambiguous=ambiguous, clusters=groups, parents=parents, frames=all_frames,
+        max_deviation=max_dev, max_ratio=max_ratio, members_present=present, anchor=state.anchor,
+        anchor_var=state.anchor_var, ratio=state.ratio, point_ids=tracks.point_ids,
+        pair_frames=state.pair_frames, pair_weight=state.pair_weight, pair_offset=state.pair_offset,
+        pair_square=state.pair_square,
     )
 
 
@@ -248,44 +301,115 @@ def _check_tracks(tracks: Tracks) -> None:
         raise ShapeError(f"tracks: expected torchseg.triangulation.Tracks, got {type(tracks).__name__}")
     bad = tracks.present & ~(torch.isfinite(tracks.points).all(-1) & torch.isfinite(tracks.sigma)
                              & (tracks.sigma >= 0))
+    if tracks.covariance is not None:
+        bad = bad | (tracks.present & ~torch.isfinite(tracks.covariance).flatten(-2).all(-1))
     if bool(bad.any()):
         f, n = bad.nonzero()[0].tolist()
-        raise ShapeError(f"tracks: expected finite points and sigma >= 0 where present, got point "
+        raise ShapeError(f"tracks: expected finite points, sigma >= 0 and covariance where present, got point "
                          f"{tracks.points[f, n].tolist()}, sigma {float(tracks.sigma[f, n])} at frame {f}, point {n}")
 
 
-def _pair_distances(X: torch.Tensor) -> torch.Tensor:
-    """Distances (m, N, N) of points X (m, N, 3); differences, not the Gram trick, for float32 accuracy."""
-    return (X[:, :, None, :] - X[:, None, :, :]).norm(dim=-1)
+@functools.lru_cache(maxsize=64)
+def _chi2_quantile_table(nu_max: int, sigmas: float) -> torch.Tensor:
+    """(nu_max + 1,) float64: the chi-square quantiles q(nu) at the two-sided tail of ``sigmas``
+    standard deviations, q(0) = inf (no degree of freedom: nothing can be rejected)."""
+    p = math.erfc(sigmas / math.sqrt(2))
+    nu = torch.arange(1, nu_max + 1, dtype=torch.float64)
+    hi = nu + 4 * sigmas * (2 * nu).sqrt() + 4 * sigmas**2
+    while bool((torch.special.gammaincc(nu / 2, hi / 2) > p).any()):
+        hi = hi * 2
+    lo = torch.zeros_like(hi)
+    for _ in range(100):  # bisection on the upper tail: 2^-100 of the bracket
+        mid = (lo + hi) / 2
+        above = torch.special.gammaincc(nu / 2, mid / 2) > p
+        lo, hi = torch.where(above, mid, lo), torch.where(above, hi, mid)
+    return torch.cat([torch.tensor([float("inf")], dtype=torch.float64), (lo + hi) / 2])
 
 
-def _fold(tracks: Tracks, frames: list[int], anchor, anchor_var, ratio, config: ClusteringConfig):
-    """Fold frames (m,) into the pair state.
+def _chi2_quantiles(nu_max: int, sigmas: float, device, dtype) -> torch.Tensor:
+    return _chi2_quantile_table(max(nu_max, 1), float(sigmas)).to(device=device, dtype=dtype)
 
-    Returns the new anchor and anchor_var (N, N), and after each frame the ratio (m, N, N)
-    and whether each pair has been present together (m, N, N).
+
+@dataclass(frozen=True)
+class _Series:
+    """The tracks over the folded frames, in folding order: points (k, N, 3) zero where absent,
+    covariances (k, N, 3, 3) zero where absent, present (k, N), and the floor variance."""
+
+    X: torch.Tensor
+    cov: torch.Tensor
+    present: torch.Tensor
+    floor_var: float
+
+    @classmethod
+    def of(cls, tracks: Tracks, frames, config: ClusteringConfig) -> _Series:
+        idx = torch.tensor(list(frames), dtype=torch.long, device=tracks.device)
+        pres = tracks.present[idx]
+        X = torch.where(pres[..., None], tracks.points[idx], 0.0)
+        cov = torch.where(pres[..., None, None], tracks.covariances()[idx], 0.0)
+        return cls(X, cov, pres, config.floor_variance)
+
+    def pairs(self, t: slice, i: torch.Tensor, j: torch.Tensor):
+        """Distances d, variances s^2 and presence of pairs (i, j) (any equal shapes, -1 for none)
+        over frames t: each (m, *shape)."""
+        valid = (i >= 0) & (j >= 0) & (i != j)
+        i, j = i.clamp_min(0), j.clamp_min(0)
+        X, cov, pres = self.X[t], self.cov[t], self.present[t]
+        diff = X[:, i] - X[:, j]  # (m, *shape, 3)
+        d = diff.norm(dim=-1)
+        u = diff / d.clamp_min(torch.finfo(d.dtype).tiny)[..., None]
+        var = torch.einsum("...a,...ab,...b->...", u, cov[:, i] + cov[:, j], u) + self.floor_var
+        return d, var, pres[:, i] & pres[:, j] & valid
+
+
+@dataclass(frozen=True)
+class _PairState:
+    """Accumulated pair evidence (N, N) each, see ``PointClusters``."""
+
+    anchor: torch.Tensor
+    anchor_var: torch.Tensor
+    ratio: torch.Tensor
+    pair_frames: torch.Tensor
+    pair_weight: torch.Tensor
+    pair_offset: torch.Tensor
+    pair_square: torch.Tensor
+
+    FIELDS = ("anchor", "anchor_var", "ratio", "pair_frames", "pair_weight", "pair_offset", "pair_square")
+
+
+def _ratio(weight, offset, square, count, quantiles):
+    """The rigidity statistic sqrt(chi2 / q(n - 1)) of pair sums (any shape); NaN below 2 frames."""
+    chi2 = (square - offset.square() / weight.clamp_min(torch.finfo(weight.dtype).tiny)).clamp_min(0)
+    q = quantiles[(count - 1).clamp(0, quantiles.shape[0] - 1)]
+    return torch.where(count >= 2, (chi2 / q).sqrt(), float("nan"))
+
+
+def _fold(series: _Series, start: int, m: int, state: _PairState, quantiles, config: ClusteringConfig):
+    """Fold series frames start .. start + m - 1 into the pair state.
+
+    Returns the new state, and after each frame the ratio (m, N, N) and whether each pair
+    has been present together (m, N, N).
     """
-    idx = torch.tensor(frames, device=tracks.device)
-    pres = tracks.present[idx]  # (m, N)
-    X = torch.where(pres[..., None], tracks.points[idx], 0.0)
-    var = torch.where(pres, tracks.sigma[idx], 0.0).square()  # (m, N)
-    D = _pair_distances(X)  # (m, N, N)
-    both = pres[:, :, None] & pres[:, None, :]
-    both = both & ~torch.eye(both.shape[-1], dtype=torch.bool, device=both.device)
-    S = var[:, :, None] + var[:, None, :]
-    had = torch.isfinite(anchor)
+    N = series.X.shape[1]
+    idx = torch.arange(N, device=series.X.device)
+    D, V, both = series.pairs(slice(start, start + m), idx[:, None], idx[None, :])  # (m, N, N)
+    had = torch.isfinite(state.anchor)
     first = both.to(torch.uint8).argmax(0)  # (N, N) first frame of the chunk with both present
     new = ~had & both.any(0)
-    anchor = torch.where(new, D.gather(0, first[None]).squeeze(0), anchor)
-    anchor_var = torch.where(new, S.gather(0, first[None]).squeeze(0), anchor_var)
-    step = torch.arange(len(frames), device=tracks.device)[:, None, None]
-    compared = both & (had | (step > first))
-    threshold = (config.threshold_sigmas * (S + anchor_var).sqrt()).clamp_min(config.floor_m)
-    q = torch.where(compared, (D - anchor).abs() / threshold, float("-inf"))
-    q = torch.cummax(q, 0).values
-    q = torch.maximum(q, torch.nan_to_num(ratio, nan=float("-inf")))
+    anchor = torch.where(new, D.gather(0, first[None]).squeeze(0), state.anchor)
+    anchor_var = torch.where(new, V.gather(0, first[None]).squeeze(0), state.anchor_var)
+    w = torch.where(both, 1 / V, 0.0)
+    delta = torch.where(both, D - torch.nan_to_num(anchor), 0.0)
+    weight = state.pair_weight + w.cumsum(0)
+    offset = state.pair_offset + (w * delta).cumsum(0)
+    square = state.pair_square + (w * delta.square()).cumsum(0)
+    count = state.pair_frames + both.long().cumsum(0)
+    q = torch.nan_to_num(_ratio(weight, offset, square, count, quantiles), nan=float("-inf"))
+    q = torch.maximum(torch.cummax(q, 0).values, torch.nan_to_num(state.ratio, nan=float("-inf")))
+    ratios = torch.where(torch.isinf(q), float("nan"), q)
+    step = torch.arange(m, device=D.device)[:, None, None]
     together = had | (new & (step >= first))  # (m, N, N) anchored by each frame
-    return anchor, anchor_var, torch.where(torch.isinf(q), float("nan"), q), together
+    state = _PairState(anchor, anchor_var, ratios[-1], count[-1], weight[-1], offset[-1], square[-1])
+    return state, ratios, together
 
 
 def _linkage(ratio: torch.Tensor, node: torch.Tensor | None = None, fixed: torch.Tensor | None = None):
@@ -304,8 +428,9 @@ def _linkage(ratio: torch.Tensor, node: torch.Tensor | None = None, fixed: torch
         Dn, Kn = r.clone(), known.clone()
     else:
         G = fixed.shape[0]
-        rows = node[:, None].expand_as(r)
-        cols = node[None, :].expand(G, -1)
+        # scatter_reduce is very slow on CPU with a stride-0 (expanded) index: materialise it
+        rows = node[:, None].expand_as(r).contiguous()
+        cols = node[None, :].expand(G, -1).contiguous()
         Dn = torch.full((G, M), float("-inf"), device=r.device, dtype=r.dtype).scatter_reduce(0, rows, r, "amax")
         Dn = torch.full((G, G), float("-inf"), device=r.device, dtype=r.dtype).scatter_reduce(
             1, cols, Dn, "amax")  # (G, G) worst ratio between groups
@@ -351,7 +476,8 @@ def _link(ratio: torch.Tensor, together: torch.Tensor) -> torch.Tensor:
 
 
 def _decides(ratio_before, link_before, ratio, link) -> bool:
-    """Whether a frame brought a decision: new pairs together, first comparisons, new non-rigid pairs."""
+    """Whether a frame brought a decision: new pairs together, first comparisons, new non-rigid pairs
+    (the caller adds: an undecided point seen again)."""
     together = torch.isfinite(link_before) != torch.isfinite(link)
     compared = torch.isfinite(ratio_before).any(1) != torch.isfinite(ratio).any(1)
     return bool(together.any() or compared.any() or ((ratio > 1) != (ratio_before > 1)).any())
@@ -364,6 +490,182 @@ def _regroup(link: torch.Tensor) -> torch.Tensor:
     if items.numel():
         labels[items] = _linkage(link[items][:, items])
     return labels
+
+
+def _merge_rigid(link: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Merge clusters (labels (N,), -1 outside) whose union is mutually rigid: a maximal partition."""
+    items = (labels >= 0).nonzero().squeeze(1)
+    if items.numel() == 0:
+        return labels
+    _, node = labels[items].unique(return_inverse=True)
+    G = int(node.max()) + 1
+    group = _linkage(link[items][:, items], node, torch.zeros(G, dtype=torch.bool, device=labels.device))
+    out = labels.clone()
+    out[items] = group
+    return _canonical(out)[1]
+
+
+def _partition(link: torch.Tensor, series: _Series, k: int, quantiles, config: ClusteringConfig):
+    """The partition (labels (N,)) of the evidence after k folded frames, and the undecided points (N,)."""
+    N = link.shape[0]
+    labels = _canonical(_regroup(link))[1]
+    for _ in range(N):  # placement rounds (a loop over moves; each moves a point or dissolves a cluster)
+        fits = _fits(link, labels)
+        if not bool((fits.sum(1) >= 2).any()):
+            break
+        score = _fit_scores(series, k, labels, fits, config)  # (N, G), inf where p does not fit
+        G = fits.shape[1]
+        rows = torch.arange(N, device=labels.device)
+        dissolved = _dissolve(link, labels, fits, score)
+        if dissolved is not None:
+            labels = _merge_rigid(link, dissolved)
+            continue
+        current = torch.where(labels >= 0, score[rows, labels.clamp_min(0)], float("inf"))
+        best, target = score.min(1)
+        gain = torch.where((labels >= 0) & (target != labels) & torch.isfinite(best), current - best, 0.0)
+        gain = torch.nan_to_num(gain, posinf=torch.finfo(gain.dtype).max)
+        # one newcomer per cluster and round: newcomers that fit the members need not fit each other
+        top = torch.zeros(G, dtype=gain.dtype, device=gain.device).scatter_reduce(0, target, gain, "amax")
+        tied = torch.where((gain > 0) & (gain == top[target]), rows, N)
+        chosen = torch.full((G,), N, dtype=torch.long, device=gain.device).scatter_reduce(0, target, tied, "amin")
+        movers = (gain > 0) & (chosen[target] == rows)
+        if not bool(movers.any()):
+            break
+        labels = _merge_rigid(link, torch.where(movers, target, labels))
+    undecided = _undecided(series, k, labels, _fits(link, labels), quantiles, config)
+    labels = _merge_rigid(link, torch.where(undecided, -1, labels))
+    return labels, undecided
+
+
+def _dissolve(link: torch.Tensor, labels: torch.Tensor, fits: torch.Tensor, score: torch.Tensor):
+    """Labels (N,) with the smallest cluster whose every member fits another cluster moved there
+    (each member to its best fit; members sent to one cluster must be mutually rigid), or None.
+
+    The fewest clusters the pair tests allow: a cluster whose points all fit elsewhere is
+    not needed to explain the evidence (a few points tied by their own weak pairs, say).
+    """
+    N, G = fits.shape
+    own = labels[:, None] == torch.arange(G, device=labels.device)
+    elsewhere = torch.where(fits & ~own, score, float("inf"))
+    best, target = elsewhere.min(1)
+    placed = torch.isfinite(best)
+    size = torch.bincount(labels[labels >= 0], minlength=G)
+    ready = torch.bincount(labels[(labels >= 0) & placed], minlength=G)
+    movable = (size > 0) & (ready == size)
+    rigid = torch.nan_to_num(link, nan=0.0) <= 1
+    for g in sorted(movable.nonzero().squeeze(1).tolist(), key=lambda c: (int(size[c]), c)):  # a loop over clusters
+        members = labels == g
+        new = torch.where(members, target, labels)
+        moved_together = members[:, None] & members[None, :] & (target[:, None] == target[None, :])
+        if bool((moved_together & ~rigid).any()):
+            continue
+        return new
+    return None
+
+
+def _members(labels: torch.Tensor, G: int) -> torch.Tensor:
+    """(G, M) the point indices of each cluster, ascending, padded with -1 (M the largest cluster)."""
+    ok = labels >= 0
+    order = torch.argsort(torch.where(ok, labels, G), stable=True)
+    lab = labels[order]
+    counts = torch.bincount(labels[ok], minlength=G)
+    M = int(counts.max()) if G else 0
+    starts = torch.cumsum(counts, 0) - counts
+    n_ok = int(ok.sum())
+    slot = torch.arange(n_ok, device=labels.device) - starts[lab[:n_ok]]
+    out = torch.full((G, max(M, 1)), -1, dtype=torch.long, device=labels.device)
+    out[lab[:n_ok], slot] = order[:n_ok]
+    return out
+
+
+def _fit_scores(series: _Series, k: int, labels: torch.Tensor, fits: torch.Tensor, config: ClusteringConfig):
+    """(N, G) how badly each point fits each cluster it is rigid with, inf elsewhere.
+
+    The generalised least-squares chi-square of "p's distances to the members of C (p
+    left out) are constant over the k folded frames", with the per-frame covariance of
+    those distances ``U Sigma_p U^T + diag(s_c^2)`` that p's noise makes non-diagonal;
+    scored ``(chi2 - dof) / sqrt(2 dof)`` (0 without a degree of freedom).
+    """
+    N, G = fits.shape
+    out = torch.full((N, G), float("inf"), device=labels.device, dtype=series.X.dtype)
+    p, g = fits.nonzero(as_tuple=True)  # (Q,) candidate (point, cluster) pairs
+    if p.numel() == 0:
+        return out
+    members = _members(labels, G)[g]  # (Q, M)
+    members = torch.where(members == p[:, None], -1, members)
+    M = members.shape[1]
+    per = max(1, config.chunk_bytes // max(1, 24 * k * M * (M + 3) * series.X.element_size()))
+    z = torch.cat([_gls_score(series, k, p[s : s + per], members[s : s + per]) for s in range(0, p.numel(), per)])
+    out[p, g] = z
+    return out
+
+
+def _gls_score(series: _Series, k: int, p: torch.Tensor, members: torch.Tensor) -> torch.Tensor:
+    """(Q,) the fit score of points p (Q,) to member sets (Q, M) (-1 padded) over k frames."""
+    t = slice(0, k)
+    X, cov, pres = series.X[t], series.cov[t], series.present[t]
+    valid = members >= 0
+    mem = members.clamp_min(0)
+    obs = pres[:, p, None] & pres[:, mem] & valid  # (k, Q, M)
+    diff = X[:, p, None, :] - X[:, mem]  # (k, Q, M, 3)
+    d = diff.norm(dim=-1)
+    u = diff / d.clamp_min(torch.finfo(d.dtype).tiny)[..., None]
+    shared = torch.einsum("tqmi,tqij,tqnj->tqmn", u, cov[:, p], u)  # p's noise, common to all its distances
+    own = torch.einsum("tqmi,tqmij,tqmj->tqm", u, cov[:, mem], u) + series.floor_var
+    S = shared + torch.diag_embed(own)
+    pair = obs[..., :, None] & obs[..., None, :]
+    eye = torch.eye(S.shape[-1], dtype=S.dtype, device=S.device)
+    P = torch.where(pair, torch.linalg.inv(torch.where(pair, S, eye)), 0.0)  # precision of the observed block
+    # offsets from the first observed distance of each member (float32 accuracy)
+    first = obs.to(torch.uint8).argmax(0)  # (Q, M)
+    ref = d.gather(0, first[None]).squeeze(0)
+    delta = torch.where(obs, d - ref, 0.0)
+    seen = obs.any(0)
+    A = P.sum(0) + torch.diag_embed((~seen).to(P.dtype))  # members never observed: a decoupled unknown
+    b = torch.einsum("tqmn,tqn->qm", P, delta)
+    level = torch.linalg.solve(A, b)  # (Q, M) the constant distances (minus ref) that fit best
+    r = torch.where(obs, delta - level, 0.0)
+    chi2 = torch.einsum("tqm,tqmn,tqn->q", r, P, r)
+    dof = (obs.sum((0, 2)) - seen.sum(1)).to(chi2.dtype)
+    return torch.where(dof > 0, (chi2 - dof) / (2 * dof).clamp_min(1).sqrt(), 0.0)
+
+
+def _undecided(series: _Series, k: int, labels: torch.Tensor, fits: torch.Tensor, quantiles,
+               config: ClusteringConfig) -> torch.Tensor:
+    """(N,) labelled points with two candidate clusters (their own among them) that did not move
+    apart while the point was seen: no pair between the two is non-rigid over its frames alone."""
+    N, G = fits.shape
+    undecided = torch.zeros(N, dtype=torch.bool, device=labels.device)
+    upper = torch.ones(G, G, dtype=torch.bool, device=labels.device).triu(1)
+    cand = fits & (labels >= 0)[:, None]
+    p, g1, g2 = (cand[:, :, None] & cand[:, None, :] & upper).nonzero(as_tuple=True)  # (Q,)
+    if p.numel() == 0:
+        return undecided
+    members = _members(labels, G)
+    one, two = members[g1], members[g2]  # (Q, M): p itself left out of its own cluster
+    one, two = torch.where(one == p[:, None], -1, one), torch.where(two == p[:, None], -1, two)
+    M = members.shape[1]
+    per = max(1, config.chunk_bytes // max(1, 32 * k * M * M * series.X.element_size()))
+    apart = torch.cat([_apart(series, k, p[s : s + per], one[s : s + per], two[s : s + per], quantiles)
+                       for s in range(0, p.numel(), per)])
+    undecided[p[~apart]] = True
+    return undecided
+
+
+def _apart(series: _Series, k: int, p: torch.Tensor, one: torch.Tensor, two: torch.Tensor, quantiles):
+    """(Q,) whether some pair between member sets one (Q, M) and two (Q, M) (-1 padded) is non-rigid
+    over the frames (of the first k) where point p (Q,) is present."""
+    t = slice(0, k)
+    d, var, both = series.pairs(t, one[:, :, None], two[:, None, :])  # (k, Q, M, M)
+    both &= series.present[t][:, p, None, None]
+    first = both.to(torch.uint8).argmax(0)
+    delta = torch.where(both, d - d.gather(0, first[None]).squeeze(0), 0.0)
+    w = torch.where(both, 1 / var, 0.0)
+    # the statistic over the growing prefixes, as the fold computes it: a point seen in every
+    # frame sees exactly the pair ratios that keep its two clusters apart
+    ratio = _ratio(w.cumsum(0), (w * delta).cumsum(0), (w * delta.square()).cumsum(0), both.long().cumsum(0),
+                   quantiles)
+    return (torch.nan_to_num(ratio, nan=0.0) > 1).flatten(2).any(2).any(0)
 
 
 def _majority(old: torch.Tensor) -> int:
@@ -425,32 +727,32 @@ def _canonical(labels: torch.Tensor):
     return tuple(clusters), out
 
 
-def _evidence(tracks: Tracks, frames: list[int], groups: list[tuple[int, ...]], anchor, anchor_var,
+def _evidence(series: _Series, cols: list[int], groups: list[tuple[int, ...]], state: _PairState,
               config: ClusteringConfig):
-    """Per group and frame: max deviation (G, m), max ratio (G, m), members present (G, m)."""
-    dev = tracks.device
+    """Per group and series frame in cols (m,): max deviation (G, m), max ratio (G, m), members present (G, m)."""
+    dev = series.X.device
     sel = torch.tensor([i for g in groups for i in g], device=dev)
     lab = torch.tensor([s for s, g in enumerate(groups) for _ in g], device=dev)
-    G, m = len(groups), len(frames)
-    idx = torch.tensor(frames, device=dev)
-    pres = tracks.present[idx][:, sel]  # (m, M)
-    X = torch.where(pres[..., None], tracks.points[idx][:, sel], 0.0)
-    var = torch.where(pres, tracks.sigma[idx][:, sel], 0.0).square()
-    A, AV = anchor[sel][:, sel], anchor_var[sel][:, sel]
-    same = (lab[:, None] == lab[None, :]) & ~torch.eye(sel.numel(), dtype=torch.bool, device=dev)
-    both = pres[:, :, None] & pres[:, None, :] & same & torch.isfinite(A)
-    D = _pair_distances(X)
+    G, m = len(groups), len(cols)
+    idx = torch.tensor(cols, device=dev)
+    sub = _Series(series.X[idx][:, sel], series.cov[idx][:, sel], series.present[idx][:, sel], series.floor_var)
+    M = sel.numel()
+    ar = torch.arange(M, device=dev)
+    D, V, both = sub.pairs(slice(None), ar[:, None], ar[None, :])  # (m, M, M)
+    A, AV = state.anchor[sel][:, sel], state.anchor_var[sel][:, sel]
+    same = lab[:, None] == lab[None, :]
+    both = both & same & torch.isfinite(A)
     d = (D - A).abs()
-    threshold = (config.threshold_sigmas * (var[:, :, None] + var[:, None, :] + AV).sqrt()).clamp_min(config.floor_m)
+    ratio = d / (config.threshold_sigmas * (V + AV).sqrt())
     ninf = float("-inf")
     pair_group = lab[:, None].expand_as(same).reshape(-1)  # (M * M,)
     out = []
-    for value in (d, d / threshold):
+    for value in (d, ratio):
         v = torch.where(both, value, ninf).reshape(m, -1)
         g = torch.full((m, G), ninf, device=dev, dtype=v.dtype).scatter_reduce(
-            1, pair_group[None].expand(m, -1), v, "amax")
+            1, pair_group[None].expand(m, -1).contiguous(), v, "amax")
         out.append(torch.where(torch.isinf(g), float("nan"), g).T)
-    count = torch.zeros(m, G, dtype=torch.long, device=dev).index_add(1, lab, pres.long())
+    count = torch.zeros(m, G, dtype=torch.long, device=dev).index_add(1, lab, sub.present.long())
     return out[0], out[1], count.T
 
 
@@ -463,15 +765,8 @@ def _fits(ratio: torch.Tensor, part: torch.Tensor) -> torch.Tensor:
     M = part.shape[0]
     if G == 0:
         return torch.zeros(M, 0, dtype=torch.bool, device=ratio.device)
-    cols = part.clamp_min(0)[None, :].expand(M, -1)
+    cols = part.clamp_min(0)[None, :].expand(M, -1).contiguous()
     known = torch.isfinite(ratio) & (part >= 0)[None, :]
     worst = torch.full((M, G), float("-inf"), device=ratio.device, dtype=ratio.dtype).scatter_reduce(
         1, cols, torch.where(known, ratio, float("-inf")), "amax")
     return (worst > float("-inf")) & (worst <= 1)
-
-
-def _ambiguous(ratio: torch.Tensor, part: torch.Tensor) -> torch.Tensor:
-    """(M,) items rigid with every compared member of some group other than their own."""
-    fits = _fits(ratio, part)
-    own = part[:, None] == torch.arange(fits.shape[1], device=part.device)
-    return (fits & ~own).any(1)

@@ -20,11 +20,12 @@ A point seen by fewer than ``min_views`` cameras in a frame is *missing* there: 
 ``Tracks.points`` and False in ``Tracks.present``, not an error.
 
 Uncertainty: the pixel noise sigma_px is estimated robustly from the residuals of all
-points and frames, ``1.4826 * median(|r| / sqrt(1 - 3 / (2 n)))`` over the residual
-components r of points with n used views (3 / (2 n) is the mean leverage of one
-component, so the correction undoes the shrinking of residuals by the fit), and floored
-at ``pixel_noise_floor_px``. The 3-D covariance of a point is sigma_px^2 (J^T J)^-1 with
-J (2n, 3) the pixel Jacobian of its used views (first-order propagation: depth, focal
+points and frames, ``1.4826 * median(|r_i| / sqrt(1 - h_i))`` over the residual components
+r_i of the used views, h_i the leverage of component i (``J_i (J^T J)^-1 J_i^T``: the fit
+shrinks residual i to variance sigma_px^2 (1 - h_i), so every studentised residual is
+N(0, sigma_px^2) however many views the point has), floored at ``pixel_noise_floor_px``.
+The 3-D covariance of a point is ``Tracks.covariance`` = sigma_px^2 (J^T J)^-1 with J
+(2n, 3) the pixel Jacobian of its n used views (first-order propagation: depth, focal
 length and the angle spread of the rays all enter through J); ``Tracks.sigma`` is the
 standard deviation along its worst direction, ``sigma_px / sqrt(lambda_min(J^T J))``.
 """
@@ -97,6 +98,8 @@ class Tracks:
     - ``rejected`` (F, N) bool: seen by enough views but rejected (behind a camera,
       degenerate geometry). ``pixel_noise_px``: the pixel noise behind ``sigma``.
     - ``point_ids`` (N,) strings or None.
+    - ``covariance`` (F, N, 3, 3) m^2: the 3-D covariance of every point, NaN where
+      missing; None: isotropic, ``sigma^2 I`` (see ``covariances``).
     """
 
     points: torch.Tensor
@@ -108,6 +111,7 @@ class Tracks:
     rejected: torch.Tensor
     pixel_noise_px: float
     point_ids: tuple[str, ...] | None = None
+    covariance: torch.Tensor | None = None
 
     def __post_init__(self):
         check_shape("points", self.points, ("F", "N", 3))
@@ -118,6 +122,8 @@ class Tracks:
         check_shape("reprojection_error", self.reprojection_error, (F, N))
         check_shape("sigma", self.sigma, (F, N))
         check_shape("rejected", self.rejected, (F, N))
+        if self.covariance is not None:
+            check_shape("covariance", self.covariance, (F, N, 3, 3))
         for name in ("present", "views", "dropped", "rejected"):
             if getattr(self, name).dtype != torch.bool:
                 raise ShapeError(f"{name}: expected dtype torch.bool, got {getattr(self, name).dtype}")
@@ -138,6 +144,13 @@ class Tracks:
     def device(self) -> torch.device:
         return self.points.device
 
+    def covariances(self) -> torch.Tensor:
+        """The 3-D covariance of every point (F, N, 3, 3): ``covariance``, else ``sigma^2 I``."""
+        if self.covariance is not None:
+            return self.covariance
+        eye = torch.eye(3, dtype=self.sigma.dtype, device=self.sigma.device)
+        return self.sigma.square()[..., None, None] * eye
+
     def to(self, device=None, dtype=None) -> Tracks:
         def move(x, floating):
             return x.to(device=device, dtype=dtype if floating else None)
@@ -147,6 +160,7 @@ class Tracks:
             points=move(self.points, True), present=move(self.present, False), views=move(self.views, False),
             dropped=move(self.dropped, False), reprojection_error=move(self.reprojection_error, True),
             sigma=move(self.sigma, True), rejected=move(self.rejected, False),
+            covariance=None if self.covariance is None else move(self.covariance, True),
         )
 
 
@@ -199,12 +213,13 @@ def triangulate(
              for s in range(0, F * N, step)]
     if parts:
         cat = (torch.cat(p, 0) for p in zip(*parts, strict=True))
-        X, used, dropped, ok, rejected, err, lam_min, noise_samples = cat
+        X, used, dropped, ok, rejected, err, lam_min, unit_cov, noise_samples = cat
     else:
         X = uv.new_zeros(0, 3)
         used = dropped = seen
         ok = rejected = seen.new_zeros(0)
         err = lam_min = noise_samples = uv.new_zeros(0)
+        unit_cov = uv.new_zeros(0, 3, 3)
 
     if config.pixel_noise_px is not None:
         noise = float(config.pixel_noise_px)
@@ -214,6 +229,7 @@ def triangulate(
         noise = config.pixel_noise_floor_px
     nan = torch.full_like(err, float("nan"))
     sigma = torch.where(ok, noise / lam_min.clamp_min(torch.finfo(uv.dtype).tiny).sqrt(), nan)
+    covariance = torch.where(ok[:, None, None], noise**2 * unit_cov, float("nan"))
     return Tracks(
         points=torch.where(ok[:, None], X, float("nan")).reshape(F, N, 3),
         present=ok.reshape(F, N),
@@ -224,6 +240,7 @@ def triangulate(
         rejected=rejected.reshape(F, N),
         pixel_noise_px=noise,
         point_ids=None if point_ids is None else tuple(point_ids),
+        covariance=covariance.reshape(F, N, 3, 3),
     )
 
 
@@ -231,7 +248,8 @@ def tracks_from_points3d(points3d: torch.Tensor, sigma: float | torch.Tensor = 0
     """Tracks from given 3-D positions points3d (F, N, 3), NaN where missing.
 
     ``sigma`` (m) is the 3-D uncertainty of every point, a number or an (F, N) tensor
-    (0: the clustering threshold's floor decides). No views (C = 0), no reprojection error.
+    (0: the clustering threshold's floor decides), isotropic: ``covariance`` is sigma^2 I.
+    No views (C = 0), no reprojection error.
     """
     check_shape("points3d", points3d, ("F", "N", 3))
     if not points3d.is_floating_point():
@@ -252,11 +270,14 @@ def tracks_from_points3d(points3d: torch.Tensor, sigma: float | torch.Tensor = 0
         raise ShapeError(f"sigma: expected values >= 0 where points are present, got min {float(sigma.min())}")
     nan = torch.full((F, N), float("nan"), dtype=points3d.dtype, device=points3d.device)
     none = torch.zeros(F, 0, N, dtype=torch.bool, device=points3d.device)
+    sigma = torch.where(present, sigma, nan)
+    eye = torch.eye(3, dtype=points3d.dtype, device=points3d.device)
     return Tracks(
         points=torch.where(present[..., None], points3d, float("nan")),
         present=present, views=none, dropped=none, reprojection_error=nan,
-        sigma=torch.where(present, sigma, nan), rejected=torch.zeros_like(present),
+        sigma=sigma, rejected=torch.zeros_like(present),
         pixel_noise_px=float("nan"), point_ids=None if point_ids is None else tuple(point_ids),
+        covariance=sigma.square()[..., None, None] * eye,
     )
 
 
@@ -409,12 +430,18 @@ def _triangulate_chunk(geo: _Geometry, ideal: torch.Tensor, seen: torch.Tensor, 
     wf = used.to(X.dtype)
     n = wf.sum(-1)
     H = torch.einsum("pcri,pcrj->pij", J * wf[..., None, None], J)
-    lam_min = torch.linalg.eigvalsh(H)[..., 0]
+    lam, vec = torch.linalg.eigh(H)
+    lam_min = lam[..., 0]
     ok = ok & front & (lam_min > 0)
     rejected = enough & ~ok
+    # (J^T J)^-1 from the eigen-decomposition: finite (and unused) where the point is rejected
+    inv_lam = torch.where(ok[:, None], 1 / lam.clamp_min(torch.finfo(X.dtype).tiny), torch.zeros_like(lam))
+    unit_cov = (vec * inv_lam[:, None, :]) @ vec.transpose(-1, -2)  # (P, 3, 3)
     rms = (torch.where(used, err.square(), torch.zeros_like(err)).sum(-1) / n.clamp_min(1)).sqrt()
-    # residual components rescaled by the mean leverage 3 / (2 n) of a point with n views
-    scale = (1 - 1.5 / n.clamp_min(2)).sqrt()  # (P,)
-    comp = r.abs() / scale[:, None, None]  # (P, C, 2)
-    noise_samples = comp[(used & ok[:, None])[..., None].expand_as(comp)]
-    return X, used, dropped, ok, rejected, rms, lam_min, noise_samples.detach()
+    leverage = torch.einsum("pcri,pij,pcrj->pcr", J, unit_cov, J)  # (P, C, 2)
+    # a residual that the fit absorbs entirely (h = 1) says nothing about the noise
+    shrink = (1 - leverage).clamp_min(0)
+    informative = (used & ok[:, None])[..., None] & (shrink > torch.finfo(X.dtype).eps ** 0.5)
+    comp = r.abs() / shrink.clamp_min(torch.finfo(X.dtype).tiny).sqrt()  # studentised residuals
+    noise_samples = comp[informative]
+    return X, used, dropped, ok, rejected, rms, lam_min, unit_cov, noise_samples.detach()

@@ -76,3 +76,15 @@ def test_hidden_hand_is_found_as_a_segment_without_points():
 def test_pipeline_refuses_what_is_not_a_scene():
     with pytest.raises(ValueError, match="Scene"):
         pipeline.run("arm", Config())
+
+
+def test_humanoid_at_the_measured_level():
+    # Eleven segments at 2 cm voxels and 0.5 px noise. The aim is a mean IoU of 0.85; thick
+    # segments that move little (pelvis, lower torso, upper thighs) stay claimed by several
+    # segments, and the run reaches about 0.69 (README, "What does not work yet").
+    syn, result, acc = _run("humanoid")
+    assert len(result.segmentation.segment_ids) == 11
+    assert acc["cluster_ari"] >= 0.94
+    assert acc["mean_iou"] >= 0.65, acc
+    limbs = [r["iou"] for r in acc["segments"] if r["name"].endswith(("upper_arm", "forearm", "shin"))]
+    assert min(limbs) >= 0.7, acc

@@ -34,6 +34,8 @@ def main() -> None:
     header = f"{'preset':<10} {'stage':<14} {'seconds':>8} {'share':>6}"
     print(header)
     print("-" * len(header))
+    warm = make_scene("arm", "small")  # first calls pay for imports and kernel set-up: not timed
+    pipeline.run(warm.scene, load(None, [f"hull.voxel_size={warm.voxel_size}", f"device={a.device}"]))
     for name in a.presets:
         syn = make_scene(name, a.size)
         config = load(None, [f"hull.voxel_size={syn.voxel_size}", f"device={a.device}"])

@@ -81,7 +81,7 @@ def run(scene: Scene, config: Config | None = None, progress: Progress | None = 
             state = segmentation.fold_frame(state, k, hulls[k], clusters.clusters, config.segmentation, config.motion)
             history.append({"frame": k, **segmentation.counts(state), "seconds": time.perf_counter() - t0})
             progress("segmentation", done, len(order))
-        seg = segmentation.relabel(segmentation.finish(state, hulls, config.segmentation, config.motion))
+        seg = segmentation.relabel(segmentation.finish(state, F, config.segmentation))
 
     with _timed(timings, "kinematics"):
         kin = kinematics.fit_kinematics(seg.resolved, grid, seg.motions, seg.segment_ids, config=config.kinematics)

@@ -145,6 +145,8 @@ class Segmentation:
     """(S,) point indices of each segment"""
     motions: RigidMotion
     """batch (S, F): frame_f_from_ref of each segment, every frame of the scene"""
+    scores: torch.Tensor
+    """(S, F): the overlap score of each motion against its frame's hull (1 at the reference)"""
     skipped: tuple[tuple[int, ...], ...]
     """(S,) frames whose motion was rejected by the segment's own voxels"""
 
@@ -201,14 +203,13 @@ def fold_frame(state: SegmentationState, frame: int, hull: torch.Tensor, cluster
     return state
 
 
-def finish(state: SegmentationState, hulls: torch.Tensor, config: SegmentationConfig,
-           motion_config: MotionSearchConfig) -> Segmentation:
-    """Final labels, resolution and motions for every frame of the scene.
+def finish(state: SegmentationState, frames: int, config: SegmentationConfig) -> Segmentation:
+    """Final labels, resolution, and motions for all ``frames`` of the scene.
 
-    hulls (F, X, Y, Z) bool. A frame not folded (none, unless the caller folded a subset)
-    gets the motion of the nearest folded frame.
+    A frame not folded (none, unless the caller folded a subset) gets the motion of the
+    nearest folded frame.
     """
-    S, F = len(state.segments), hulls.shape[0]
+    S, F = len(state.segments), frames
     grid, dev = state.grid, state.ref_hull.device
     X, Y, Z = grid.shape
     labels = torch.full(grid.shape, OUTSIDE, dtype=torch.int16, device=dev)
@@ -229,11 +230,11 @@ def finish(state: SegmentationState, hulls: torch.Tensor, config: SegmentationCo
     _scatter(resolved_grid, state.hull_index, resolved)
     confidence_grid = torch.zeros(grid.shape, dtype=torch.float32, device=dev)
     _scatter(confidence_grid, state.hull_index, confidence.float())
-    motions = _all_frames(state, F)
+    motions, scores = _all_frames(state, F)
     return Segmentation(
         grid=grid, labels=labels, membership=membership, resolved=resolved_grid, confidence=confidence_grid,
         segment_ids=tuple(s.id for s in state.segments), segment_points=tuple(s.points for s in state.segments),
-        motions=motions, skipped=tuple(tuple(sorted(s.skipped)) for s in state.segments),
+        motions=motions, scores=scores, skipped=tuple(tuple(sorted(s.skipped)) for s in state.segments),
     )
 
 
@@ -257,7 +258,7 @@ def relabel(seg: Segmentation) -> Segmentation:
     return Segmentation(
         grid=seg.grid, labels=remap(seg.labels), membership=seg.membership, resolved=remap(seg.resolved),
         confidence=seg.confidence, segment_ids=tuple(range(1, len(old) + 1)), segment_points=seg.segment_points,
-        motions=seg.motions, skipped=seg.skipped,
+        motions=seg.motions, scores=seg.scores, skipped=seg.skipped,
     )
 
 
@@ -635,13 +636,10 @@ def _scatter(volume: torch.Tensor, index: torch.Tensor, values: torch.Tensor) ->
     volume[index[:, 0], index[:, 1], index[:, 2]] = values.to(volume.dtype)
 
 
-def _all_frames(state, F: int) -> RigidMotion:
+def _all_frames(state, F: int) -> tuple[RigidMotion, torch.Tensor]:
+    """Motions (S, F) and their scores (S, F); a frame not folded takes the nearest folded frame's."""
     folded = sorted(state.folded)
-    out = []
-    for seg in state.segments:
-        row = []
-        for f in range(F):
-            near = min(folded, key=lambda g: (abs(g - f), g))
-            row.append(seg.motions[near])
-        out.append(RigidMotion.stack(row))
-    return RigidMotion.stack(out)
+    nearest = [min(folded, key=lambda g: (abs(g - f), g)) for f in range(F)]
+    motions = RigidMotion.stack([RigidMotion.stack([seg.motions[g] for g in nearest]) for seg in state.segments])
+    scores = torch.tensor([[seg.scores[g] for g in nearest] for seg in state.segments], dtype=torch.float32)
+    return motions, scores.reshape(len(state.segments), F)

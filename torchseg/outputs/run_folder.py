@@ -54,8 +54,8 @@ def segments_json(result) -> dict:
     names = result.kinematics.names
     segments = []
     for s, sid in enumerate(seg.segment_ids):
-        motion = [{"frame": f, "R": seg.motions.R[s, f].tolist(), "t": seg.motions.t[s, f].tolist()}
-                  for f in range(scene.frames)]
+        motion = [{"frame": f, "R": seg.motions.R[s, f].tolist(), "t": seg.motions.t[s, f].tolist(),
+                   "score": round(float(seg.scores[s, f]), 4)} for f in range(scene.frames)]
         segments.append({"id": sid, "name": names[s], "points": [scene.point_ids[i] for i in seg.segment_points[s]],
                          "voxels": counts[s], "skipped_frames": list(seg.skipped[s]), "motion": motion})
     return {"reference_frame": scene.reference_frame, "frames": list(range(scene.frames)), "segments": segments,

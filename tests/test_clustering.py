@@ -314,7 +314,8 @@ def test_point_near_a_joint_does_not_merge_the_segments():
     assert len(res.clusters) == 2
     others = torch.arange(j)
     assert adjusted_rand_index(res.labels[others], truth[others]) == 1.0
-    assert res.labels[j] >= 0 and res.ambiguous[j] and res.ambiguous.sum() == 1
+    # rigid with both segments and fitting both: left undecided, not forced into either
+    assert res.labels[j] == -1 and res.ambiguous[j] and res.ambiguous.sum() == 1
 
 
 def test_clusters_stop_changing_once_separated():
@@ -338,24 +339,41 @@ def test_clusters_stop_changing_once_separated():
     assert torch.equal(batch.members_present, history[-1].members_present)
 
 
-@pytest.mark.parametrize("refine_only", [False, True])
-def test_sequence_never_merges(preset_tracks, refine_only):
-    tracks, _ = preset_tracks("chain", noise_px=0.3, seed=1)
-    config = ClusteringConfig(refine_only=refine_only)
-    res = cluster_points(tracks, frames=[], config=config)
+@pytest.mark.parametrize("preset", ["arm", "arm_hand", "chain", "humanoid"])
+def test_sequence_only_splits(preset_tracks, preset):
+    """Folded one frame at a time as the pipeline does: each partition of the decided points
+    refines the previous one (no two points of different clusters ever share one later in the
+    sequence unless one of them passed through the undecided pool), clusters stay mutually
+    rigid, and the last partition is cluster_points over all frames."""
+    tracks, _ = preset_tracks(preset)
+    res = cluster_points(tracks, frames=[])
+    assert res.clusters == (tuple(range(tracks.num_points)),)
+    splits = 0
     for f in range(1, tracks.frames):
-        new = update_clusters(res, tracks, f, config)
-        if refine_only:
-            assert refines(res.labels, new.labels)
-        else:  # two clusters always hold a non-rigid pair: their union can never form again
-            for a in range(len(new.clusters)):
-                for b in range(a + 1, len(new.clusters)):
-                    cross = new.ratio[list(new.clusters[a])][:, list(new.clusters[b])]
-                    assert torch.nan_to_num(cross, nan=0.0).max() > 1
+        new = update_clusters(res, tracks, f)
+        assert refines(res.labels, new.labels), f
         for members in new.clusters:
             inside = new.ratio[list(members)][:, list(members)]
             assert torch.nan_to_num(inside, nan=0.0).max() <= 1
+        # a cluster only changes (splits, or returns points to the pool) once it holds a non-rigid pair
+        for members in res.clusters:
+            m = list(members)
+            if new.labels[m].unique().numel() > 1 or (new.labels[m] < 0).any():
+                assert (new.ratio[m][:, m] > 1).any(), (f, members)
+                splits += 1
         res = new
+    assert splits >= 1
+    batch = cluster_points(tracks)
+    assert res.clusters == batch.clusters and torch.equal(res.labels, batch.labels)
+    assert torch.equal(res.ambiguous, batch.ambiguous)
+
+
+def test_refinement_check_catches_a_merge():
+    """The check the sequence test relies on fails on a merge and passes a split and pool joins."""
+    old = torch.tensor([0, 0, 1, 1, -1])
+    assert refines(old, torch.tensor([0, 1, 2, 2, 2]))  # a split; the undecided point joins
+    assert refines(old, torch.tensor([0, -1, 1, 1, 1]))
+    assert not refines(old, torch.tensor([0, 0, 0, 1, 1]))  # point 2 moved into cluster 0
 
 
 def test_deterministic_and_order_free():
@@ -391,53 +409,57 @@ def preset_tracks():
     return get
 
 
-@pytest.mark.parametrize("preset", ["arm", "arm_hand", "chain"])
+@pytest.mark.parametrize("preset", ["arm", "arm_hand", "chain", "humanoid"])
 def test_presets_recover_true_segments(preset_tracks, preset):
-    tracks, truth = preset_tracks(preset)  # the preset's own noise, occlusion on
-    for refine_only in (False, True):
-        res = cluster_points(tracks, config=ClusteringConfig(refine_only=refine_only))
-        assert adjusted_rand_index(res.labels, truth.point_segment) == 1.0
-        assert len(res.clusters) == len(truth.segment_names)
+    """The preset's own noise, occlusion on, the CI size. Every point is decided except, on the
+    humanoid, point 21 (left upper arm, near the shoulder): its joint-test ratio against the torso
+    is 0.92, against its own arm 0.84, both under 1, so it is left undecided rather than guessed."""
+    tracks, truth = preset_tracks(preset)
+    res = cluster_points(tracks)
+    seg = truth.point_segment
+    undecided = (res.labels < 0).nonzero().squeeze(1).tolist()
+    assert undecided == ([21] if preset == "humanoid" else []) and res.ambiguous[undecided].all()
+    placed = res.labels >= 0
+    assert adjusted_rand_index(res.labels[placed], seg[placed]) == 1.0
+    assert len(res.clusters) == len(truth.segment_names)
     assert res.cluster_point_ids()[0][0] == "p0"
 
 
 @pytest.mark.parametrize("preset", ["arm", "arm_hand"])
 def test_arms_at_half_a_pixel(preset_tracks, preset):
+    """Above the presets' noise: every decided point is right; on arm_hand two forearm points near
+    the wrist stay rigid with the hand's single point over the whole sequence (the hand turns back
+    to where it started) and are left undecided rather than guessed."""
     tracks, truth = preset_tracks(preset, noise_px=0.5)
     res = cluster_points(tracks)
-    assert adjusted_rand_index(res.labels, truth.point_segment) == 1.0
-
-
-UNDECIDABLE = 39
-"""The humanoid's point (left thigh) seen by two cameras only in frames 0 and 10, where the pelvis,
-both thighs and the left shin are in the same relative pose: no evidence can place it."""
+    seg = truth.point_segment
+    placed = res.labels >= 0
+    assert adjusted_rand_index(res.labels[placed], seg[placed]) == 1.0
+    assert len(res.clusters) == len(truth.segment_names)
+    unplaced = (~placed).nonzero().squeeze(1).tolist()
+    assert len(unplaced) == (0 if preset == "arm" else 2) and res.ambiguous[~placed].all()
+    for p in unplaced:  # rigid with every member of a cluster that is not its segment's
+        fits = [c for c in res.clusters if (torch.nan_to_num(res.ratio[p, list(c)], nan=0.0) <= 1).all()]
+        assert len(fits) >= 2 and any(seg[c[0]] != seg[p] for c in fits)
 
 
 def _humanoid_checks(tracks, truth, res):
-    """What holds at every size and noise: 11 mutually rigid clusters, the undecidable point left out."""
-    seg = truth.point_segment
+    """11 mutually rigid clusters, every point decided: the adjusted Rand index over all points."""
     assert len(res.clusters) == len(truth.segment_names) == 11
     for members in res.clusters:
         inside = res.ratio[list(members)][:, list(members)]
         assert torch.nan_to_num(inside, nan=0.0).max() <= 1
-    assert tracks.present[:, UNDECIDABLE].nonzero().squeeze(1).tolist() == [0, 10]
-    d = (truth.points3d[:, UNDECIDABLE, None] - truth.points3d).norm(dim=-1)  # (F, N)
-    for name in ("pelvis", "right_thigh", "left_thigh", "left_shin"):
-        same = seg == truth.segment_names.index(name)
-        assert (d[10, same] - d[0, same]).abs().max() < 1e-6
-    assert (res.labels < 0).nonzero().squeeze(1).tolist() == [UNDECIDABLE] and res.ambiguous[UNDECIDABLE]
-    placed = res.labels >= 0
-    return adjusted_rand_index(res.labels[placed], seg[placed])
+    assert (res.labels >= 0).all() and not res.ambiguous.any()
+    return adjusted_rand_index(res.labels, truth.point_segment)
 
 
-@pytest.mark.parametrize("size", ["small", "full"])
-def test_humanoid_noise_free(preset_tracks, size):
-    tracks, truth = preset_tracks("humanoid", size, noise_px=0.0)
+def test_humanoid_noise_free(preset_tracks):
+    tracks, truth = preset_tracks("humanoid", "small", noise_px=0.0)
     assert _humanoid_checks(tracks, truth, cluster_points(tracks)) == 1.0
 
 
 def test_humanoid_full_size_recovers_the_segments(preset_tracks):
-    """0.5 px, 12 cameras, occlusion on, 640x480: every placed point is on its true segment."""
+    """0.5 px, 12 cameras, occlusion on, 640x480 (the CI size, 320x240, is in the preset tests)."""
     tracks, truth = preset_tracks("humanoid", "full")
     res = cluster_points(tracks)
     assert _humanoid_checks(tracks, truth, res) == 1.0
@@ -447,20 +469,22 @@ def test_humanoid_full_size_recovers_the_segments(preset_tracks):
     assert one_by_one.clusters == res.clusters
 
 
-def test_humanoid_small_size_is_noise_limited(preset_tracks):
-    """At 320x240 the 3-D noise doubles (distance sd ~4 mm) and a few points near a joint carry too
-    little evidence against the neighbouring segment: point 20 (right forearm, seen in 7 frames)
-    has a generalised least-squares noncentrality of only 10 against the upper arm (its true
-    distances to the upper-arm points vary by ~3 sd over the whole sequence), so even an ideal
-    test misplaces such a point some 5-15 % of the time. Here (seed 0) it lands on the upper arm,
-    flagged ambiguous; every segment is still found and every other point is right (ARI 0.944)."""
-    tracks, truth = preset_tracks("humanoid", "small")
-    res = cluster_points(tracks)
-    ari = _humanoid_checks(tracks, truth, res)
-    seg = truth.point_segment
-    wrong = [i for c in res.clusters for i in c if seg[i] != torch.bincount(seg[list(c)]).argmax()]
-    assert len(wrong) <= 1 and res.ambiguous[wrong].all()  # misplaced only where rigid with both segments
-    assert ari > 0.94
+def test_humanoid_points_are_decidable(preset_tracks):
+    """The preset's motion ends away from its start and turns every joint by 30 degrees or more,
+    so that every point is seen in two frames or more and, between two frames where it is seen,
+    its distance to some point of each other segment changes by over 2 cm (at rest at both ends,
+    a thigh point seen only in the first and last frames had no such change)."""
+    tracks, truth = preset_tracks("humanoid", "small", noise_px=0.0)
+    seg, X = truth.point_segment, truth.points3d
+    assert (tracks.present.sum(0) >= 2).all()
+    d = (X[:, :, None] - X[:, None, :]).norm(dim=-1)  # (F, N, N)
+    both = tracks.present[:, :, None] & tracks.present[:, None, :]
+    change = torch.where(both, d, -1.0).amax(0) - torch.where(both, d, 1e9).amin(0)  # (N, N)
+    S = len(truth.segment_names)
+    onehot = torch.nn.functional.one_hot(seg, S).bool()  # (N, S)
+    best = torch.where(onehot[None, :, :], change[:, :, None], -1.0).amax(1)  # (N, S) over each segment's points
+    print(f"smallest largest change: {best[~onehot].min().item() * 1000:.1f} mm")
+    assert (best[~onehot] > 0.015).all()
 
 
 def test_bad_inputs_and_tiny_cases():

@@ -406,3 +406,19 @@ def test_bad_inputs(models):
         to_urdf(kin, motions, mesh_paths=["a.ply"])
     with pytest.raises(ShapeError, match="at least one frame"):
         to_bvh(kin, motions[:, :0])
+
+
+def test_bvh_euler_angles_near_the_lock_from_float32_motions():
+    # a knee bent by exactly 90 degrees, computed in float32: R[2, 1] is -1 + 4e-8, where arcsin
+    # put x 0.016 degrees off the lock and z, y half a turn wrong
+    from torchseg.exports.bvh import _euler_zxy
+
+    angles = torch.tensor([[-math.pi / 2, 0, 0], [math.pi / 2 - 1e-4, 0.2, 0], [-math.pi / 2 + 3e-4, 0, 0.1]])
+    R = axis_angle_to_matrix(angles).to(torch.float32).double().numpy()
+    z, x, y = np.moveaxis(_euler_zxy(R), -1, 0)
+
+    def rot(axis, a):
+        return axis_angle_to_matrix(torch.tensor(a)[:, None] * torch.tensor(axis, dtype=torch.float64)).numpy()
+
+    back = rot([0, 0, 1.0], z) @ rot([1.0, 0, 0], x) @ rot([0, 1.0, 0], y)
+    assert np.abs(back - R).max() < 1e-6

@@ -15,7 +15,9 @@ from torchseg.hull import (
     _Rig,
     carve,
     carve_dense,
+    occupancy_fractions,
     scene_grid,
+    visual_hull_fractions,
     visual_hulls,
     working_bounds,
 )
@@ -226,6 +228,79 @@ def test_factor_one_is_dense():
     assert torch.equal(carve(cams, sil, grid, HullConfig(coarse_factor=1)), carve_dense(cams, sil, grid))
 
 
+# anti-aliased fractions --------------------------------------------------------------------
+
+
+def pooled(occupancy, s):
+    """(F, sX, sY, sZ) bool -> (F, X, Y, Z) float32 share of each s^3 block that is occupied."""
+    F, X, Y, Z = occupancy.shape[0], *(n // s for n in occupancy.shape[1:])
+    blocks = occupancy.reshape(F, X, s, Y, s, Z, s)
+    return blocks.sum((2, 4, 6), dtype=torch.int32).to(torch.float32) / s**3
+
+
+@pytest.mark.parametrize("rule", [RULES[1], RULES[8]], ids=lambda r: RULE_ID.format(**r))
+def test_fractions_match_per_subvoxel_reference(rule, reference_scene):
+    cams, grid, sil, _ = reference_scene
+    s = 2
+    fine = grid.subdivide(s)
+    want = torch.from_numpy(np.stack([reference_rule(*reference_votes(cams, x, fine), len(cams), **rule)
+                                      for x in sil]))
+    got = occupancy_fractions(cams, sil, grid, HullConfig(**rule), supersample=s)
+    assert got.dtype == torch.float32 and got.shape == (2, 10, 8, 6)
+    assert torch.equal(got, pooled(want, s))
+    assert bool(((got > 0) & (got < 1)).any())  # partial voxels exist here
+
+
+@pytest.mark.parametrize("shape,s,budget", [((9, 8, 7), 3, 2**16), ((6, 5, 4), 4, 2**28), ((5, 7, 3), 1, 2**20)])
+def test_fractions_equal_dense_carving_pooled(shape, s, budget, device, ring_scene):
+    cams, sil = (x.to(device) for x in ring_scene)
+    grid = VoxelGrid((-0.3, -0.25, -0.28), 0.6 / max(shape), shape)
+    config = HullConfig(chunk_bytes=budget, supersample=s)  # 2**16: many chunks, slabs and frame batches
+    got = occupancy_fractions(cams, sil, grid, config)
+    assert got.device == sil.device
+    assert torch.equal(got, pooled(carve_dense(cams, sil, grid.subdivide(s), config), s))
+    if s == 1:
+        assert torch.equal(got, carve(cams, sil, grid, config).float())
+
+
+def test_fractions_approach_the_true_occupancy_of_a_ball():
+    # a ball seen by 8 cameras: its visual hull is nearly the ball, whose per-voxel occupancy is known
+    cams = ring_cameras(C=8, size=(320, 240), focal=300.0)
+    radius = 0.2
+    sil = blob_silhouettes(cams, radii=(radius,) * 3, centre=(0, 0, 0), points=200000)
+    grid = VoxelGrid((-0.25, -0.25, -0.25), 0.05, (11, 11, 11))
+    n = 8
+    offsets = (torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5) / n - 0.5
+    samples = grid.centres().reshape(-1, 1, 3) + offsets * grid.voxel_size
+    truth = (samples.norm(dim=-1) <= radius).float().mean(-1).reshape(grid.shape)
+    band = (truth > 0) & (truth < 1)
+    fractions = occupancy_fractions(cams, sil, grid, supersample=4)
+    centres = carve(cams, sil, grid).float()
+    error = (fractions - truth)[band].abs().mean()
+    aliased = (centres - truth)[band].abs().mean()
+    assert float(error) < 0.1 and float(error) < 0.4 * float(aliased)
+    volume = float(fractions.sum()) * grid.voxel_size**3
+    assert volume == pytest.approx(4 / 3 * math.pi * radius**3, rel=0.06)  # measured +4.2%: the hull bulges
+
+
+def test_fractions_shapes_and_bad_inputs(reference_scene):
+    cams, grid, sil, _ = reference_scene
+    H, W = cams.image_size
+    single = occupancy_fractions(cams, sil[0], grid, supersample=2)
+    assert single.shape == grid.shape and torch.equal(single, occupancy_fractions(cams, sil, grid, supersample=2)[0])
+    assert occupancy_fractions(cams, torch.zeros(0, 3, H, W, dtype=torch.bool), grid).shape == (0, 10, 8, 6)
+    one = VoxelGrid((0, 0, 0), 0.05, (1, 1, 1))
+    assert occupancy_fractions(cams, sil, one).shape == (2, 1, 1, 1)
+    with pytest.raises(ConfigError, match="supersample: expected an integer >= 1, got 0"):
+        occupancy_fractions(cams, sil, grid, supersample=0)
+    with pytest.raises(ShapeError, match="VoxelGrid"):
+        occupancy_fractions(cams, sil, (grid.origin, 0.05, grid.shape))
+    with pytest.raises(ShapeError, match="torch.bool, got torch.uint8"):
+        occupancy_fractions(cams, sil.to(torch.uint8), grid)
+    with pytest.raises(ShapeError, match="Scene"):
+        visual_hull_fractions(None, grid)
+
+
 # degenerate inputs -------------------------------------------------------------------------
 
 
@@ -294,6 +369,8 @@ def test_bad_inputs():
     ("voxel_size", 0.0, "positive finite number, got 0.0"),
     ("coarse_margin_px", -0.5, ">= 0, got -0.5"),
     ("chunk_bytes", 1000, ">= 65536, got 1000"),
+    ("supersample", 0, ">= 1, got 0"),
+    ("fractions", "yes", "true or false, got 'yes'"),
 ])
 def test_bad_config(field, value, match):
     with pytest.raises(ConfigError, match=match):

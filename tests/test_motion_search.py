@@ -227,15 +227,16 @@ def test_collinear_points_fall_back_to_the_axis_search(toy):
 # the presets ---------------------------------------------------------------------------------
 
 
-def _carved(preset, size="small"):
+def _carved(preset, size="small", fractions=False):
+    """The preset, its grid and its hulls: (F, X, Y, Z) bool, or anti-aliased fractions (float)."""
     pytest.importorskip("torchseg.synthetic")
-    from torchseg.hull import HullConfig, carve, scene_grid
+    from torchseg.hull import HullConfig, carve, occupancy_fractions, scene_grid
     from torchseg.synthetic import make_scene
 
     syn = make_scene(preset, size=size, seed=0)
     grid = scene_grid(syn.scene, HullConfig(voxel_size=syn.voxel_size))
-    hulls = carve(syn.scene.cameras, syn.scene.silhouettes, grid)
-    return syn, grid, hulls
+    carver = occupancy_fractions if fractions else carve
+    return syn, grid, carver(syn.scene.cameras, syn.scene.silhouettes, grid)
 
 
 @pytest.fixture(scope="module")
@@ -248,27 +249,36 @@ def arm_hand():
     return _carved("arm_hand")
 
 
+@pytest.fixture(scope="module")
+def arm_hand_fractions():
+    return _carved("arm_hand", fractions=True)
+
+
 def _track(data, segment, count, region_kind, guesses=None):
     syn, grid, hulls = data
     truth = syn.truth
     s = truth.segment_names.index(segment)
     centres = grid.centres()
-    own = centres[(truth.labels(grid) == s + 1) & hulls[0]]
+    occupied = hulls[0] >= 0.5 if hulls.is_floating_point() else hulls[0]
+    own = centres[(truth.labels(grid) == s + 1) & occupied]
     points = truth.points3d[:, (truth.point_segment == s).nonzero().squeeze(1)[:count]]
     if region_kind == "segment":
         region = own
     else:
-        hull_points = centres[hulls[0]]
+        hull_points = centres[occupied]
         region = hull_points[region_near_points(hull_points, points[0], MotionSearchConfig().region_radius)]
     motions, _ = track_motions(points[0], points, region, hulls, grid, 0, guesses)
     rot, trans = motion_error(motions, truth.motions[s], own.mean(0))
     return rot[1:] / DEG, trans[1:] * 1000
 
 
-# Measured on the presets as generated (2 cm voxels, 8 cameras), the hull's aliasing and
-# phantom volume put the best overlap a degree or two off the truth in some frames (the toy
-# above shows the searches themselves reach 0.1 degrees on anti-aliased hulls). Bounds:
-# the measured worst frame with some margin; the mean error bounds the typical frame.
+# Measured on the presets as generated (2 cm voxels, 8 cameras), the best overlap sits a
+# degree or a few off the truth in some frames: the arm's segments are ellipsoids of
+# revolution about 5 voxels across, so the roll about the long axis rests on a lever of
+# 2-5 cm (1 degree moves the volume by under 1 mm, 1/20 voxel), and the neighbouring
+# segment moves through the band at the joint (the toy above shows the searches reach
+# 0.1 degrees on anti-aliased hulls of a shape without symmetry). Bounds: the measured
+# worst frame with some margin; the mean error bounds the typical frame.
 @pytest.mark.parametrize("preset", ["arm", "arm_hand"])
 @pytest.mark.parametrize("segment", ["upper_arm", "forearm"])
 @pytest.mark.parametrize("region_kind", ["segment", "near"])
@@ -278,33 +288,60 @@ def test_preset_two_point_search(preset, segment, region_kind, request):
     assert float(rot.max()) < 4.5 and float(rot.mean()) < 2.0
 
 
+@pytest.mark.parametrize("preset", ["arm", "arm_hand"])
 @pytest.mark.parametrize("segment", ["upper_arm", "forearm"])
 @pytest.mark.parametrize("region_kind", ["segment", "near"])
-def test_preset_one_point_search(arm, segment, region_kind):
-    rot, trans = _track(arm, segment, 1, region_kind)
+def test_preset_one_point_search(preset, segment, region_kind, request):
+    rot, trans = _track(request.getfixturevalue(preset), segment, 1, region_kind)
     if region_kind == "segment":
         assert float(trans.max()) < 5.0 and float(rot.max()) < 4.5 and float(rot.mean()) < 2.5
     else:  # a ball of hull around one point pins the rotation least
         assert float(trans.max()) < 10.0 and float(rot.max()) < 7.0 and float(rot.mean()) < 4.5
 
 
-def test_preset_hand_without_points(arm_hand):
-    syn, _, _ = arm_hand
+@pytest.mark.parametrize("segment,count,region_kind,max_deg", [
+    ("upper_arm", 2, "segment", 2.0), ("forearm", 2, "near", 3.5), ("forearm", 1, "segment", 3.5),
+    ("upper_arm", 1, "near", 5.0),
+])
+def test_preset_search_on_fractions(arm_hand_fractions, segment, count, region_kind, max_deg):
+    # measured on fractions (4^3 sub-samples) at 2 cm: 1.24, 2.54, 2.53, 3.87 degrees (bool hulls: 1.24, 3.07,
+    # 2.77, 5.35); the fine stages score the fractions as given
+    rot, trans = _track(arm_hand_fractions, segment, count, region_kind)
+    assert float(rot.max()) < max_deg and float(trans.max()) < 5.0
+
+
+def _hand_without_points(data):
+    syn = data[0]
     forearm = syn.truth.motions[syn.truth.segment_names.index("forearm")]
     hand = syn.truth.motions[syn.truth.segment_names.index("hand")]
-    rot, trans = _track(arm_hand, "hand", 0, "segment", guesses=forearm)
     guess_rot, _ = motion_error(forearm, hand)
     assert float(guess_rot.max()) > 40 * DEG  # the wrist turns far from the neighbour's motion
+    return _track(data, "hand", 0, "segment", guesses=forearm)
+
+
+def test_preset_hand_without_points(arm_hand, arm_hand_fractions):
+    rot, trans = _hand_without_points(arm_hand)  # measured: 10.1 degrees at worst, 5.5 on average, 12.7 mm
     assert float(rot.max()) < 12.0 and float(rot.mean()) < 7.0 and float(trans.max()) < 15.0
+    rot, trans = _hand_without_points(arm_hand_fractions)  # measured: 5.8, 3.3 on average, 5.0 mm
+    assert float(rot.max()) < 7.0 and float(rot.mean()) < 4.0 and float(trans.max()) < 7.0
 
 
 @pytest.mark.slow
-def test_preset_two_point_search_at_full_size():
-    # at 1 cm voxels the 2-point search meets 1 degree and 5 mm on every frame
-    data = _carved("arm", size="full")
+def test_preset_searches_at_full_size():
+    # 1 cm voxels, fractions: 2 points and 1 point with the segment's own region meet 1 degree and 5 mm
+    # (measured 0.52 / 0.71 and 0.56 / 1.00 degrees); the hull near the points, and the hand, come close
+    data = _carved("arm_hand", size="full", fractions=True)
     for segment in ("upper_arm", "forearm"):
         rot, trans = _track(data, segment, 2, "segment")
         assert float(rot.max()) < 1.0 and float(trans.max()) < 5.0
+    rot, trans = _track(data, "upper_arm", 1, "segment")
+    assert float(rot.max()) < 1.0 and float(trans.max()) < 5.0
+    rot, trans = _track(data, "forearm", 1, "segment")
+    assert float(rot.max()) < 1.3 and float(trans.max()) < 5.0
+    rot, trans = _track(data, "forearm", 2, "near")  # measured 1.54
+    assert float(rot.max()) < 2.0 and float(trans.max()) < 5.0
+    rot, trans = _hand_without_points(data)  # measured 3.0 degrees at worst, 1.7 on average, 2.2 mm
+    assert float(rot.max()) < 4.0 and float(rot.mean()) < 2.5 and float(trans.max()) < 5.0
 
 
 # bad inputs ----------------------------------------------------------------------------------

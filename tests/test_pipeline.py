@@ -56,8 +56,8 @@ def test_arm_outputs_are_consistent(arm):
     assert (torch.tensor(kin.joints[0].center, dtype=torch.float64) - true).norm() < 0.01
 
 
-# arm_hand: the hand (one point) limits it; measured 0.916 at 2 cm, 0.916 at 1 cm (the aim is 0.92)
-@pytest.mark.parametrize("preset, minimum", [("arm_hand", 0.90), ("chain", 0.92)])
+# measured at 2 cm: arm_hand 0.961 (the hand, one point, limits it), chain 0.948; the aim is 0.92
+@pytest.mark.parametrize("preset, minimum", [("arm_hand", 0.94), ("chain", 0.93)])
 def test_presets_reach_their_iou(preset, minimum):
     syn, result, acc = _run(preset)
     assert acc["mean_iou"] >= minimum, acc
@@ -79,12 +79,14 @@ def test_pipeline_refuses_what_is_not_a_scene():
 
 
 def test_humanoid_at_the_measured_level():
-    # Eleven segments at 2 cm voxels and 0.5 px noise. The aim is a mean IoU of 0.85; thick
-    # segments that move little (pelvis, lower torso, upper thighs) stay claimed by several
-    # segments, and the run reaches about 0.69 (README, "What does not work yet").
+    # Eleven segments at 2 cm voxels and 0.5 px noise. The paper's consistency test leaves half
+    # of the hull claimed by several segments (thick pelvis, torso and thighs); the resolution
+    # (segments that rebuild every frame's hull) reaches a mean IoU of 0.850 here, 0.86 at 1 cm
+    # (README). Every placed point is on its true segment.
     syn, result, acc = _run("humanoid")
     assert len(result.segmentation.segment_ids) == 11
-    assert acc["cluster_ari"] >= 0.94
-    assert acc["mean_iou"] >= 0.65, acc
-    limbs = [r["iou"] for r in acc["segments"] if r["name"].endswith(("upper_arm", "forearm", "shin"))]
-    assert min(limbs) >= 0.7, acc
+    assert acc["cluster_ari"] == 1.0
+    assert acc["mean_iou"] >= 0.84, acc
+    assert min(r["iou"] for r in acc["segments"]) >= 0.7, acc
+    limbs = [r["iou"] for r in acc["segments"] if r["name"].endswith(("upper_arm", "forearm"))]
+    assert min(limbs) >= 0.8, acc

@@ -18,47 +18,54 @@ found non-rigid stays so. Evidence accumulates: a pair whose distance is off by 
 sigma in many frames is non-rigid although no single frame is. The sums are kept
 relative to the pair's *anchor*, its distance in the first folded frame with both
 present (float32 accuracy). A pair present together in one frame only counts as rigid
-so far (ratio 0); a pair never present together has no evidence at all and neither
-joins nor blocks a merge.
+so far (ratio 0); a pair never present together has no evidence at all.
 
-Clusters. A cluster is a set of *mutually* rigid points (every pair inside it that was
-present together has ratio <= 1), and the partition is maximal: any two clusters hold
-a non-rigid pair (or were never seen together). It is built in three steps.
+Fit of a point to a cluster. Pairs alone cannot place a point near a joint, or on a
+segment that moves little relative to its neighbour: it stays rigid with both. The
+joint test is the generalised least-squares chi-square of "p's distances to all
+members of C are constant" over the folded frames: the distances share p's noise, so
+per frame their covariance is ``U Sigma_p U^T + diag(s_c^2)`` (U the unit vectors to
+the members), not diagonal. C is *open* for p while no pair of p with a member is
+non-rigid and that chi-square stays below its k-sigma quantile (the same tail as the
+pair test); otherwise C *rejects* p.
 
-1. Complete linkage on the ratios, cut at 1: the two groups whose worst pair is the
-   most rigid merge first, and only while that worst pair stays rigid. Unlike single
-   linkage, a point near a joint, rigid with both segments, cannot chain them.
-2. Placement of the points rigid with several clusters (*ambiguous*: near a joint, or
-   on a segment that moves little relative to its neighbour): linkage order alone
-   places them by their single worst pair, so each is moved to the cluster it fits
-   best as a whole. The fit of point p to cluster C is the generalised least-squares
-   chi-square of "p's distances to all members of C are constant": the distances
-   share p's noise, so per frame their covariance is ``U Sigma_p U^T + diag(s_c^2)``
-   (U the unit vectors to the members), not diagonal; it is scored as
-   ``(chi2 - dof) / sqrt(2 dof)``. Each round, first the fewest clusters: the smallest
-   cluster whose every member fits another cluster is dissolved into those (a few
-   points tied together only by their own weak pairs explain nothing); else every
-   cluster takes at most its best gaining newcomer (so clusters stay mutually rigid).
-   Then clusters whose union has become mutually rigid merge; rounds repeat until
+Best partition. From all the evidence so far, the partition that explains it with the
+fewest mutually rigid clusters: complete linkage on the pair ratios cut at 1 (unlike
+single linkage, a point near a joint, rigid with both segments, cannot chain them),
+then points rigid with several clusters are moved to the one they fit best (the joint
+test's ``(chi2 - dof) / sqrt(2 dof)``), a cluster whose every member fits elsewhere is
+dissolved, clusters whose union is mutually rigid merge; a point seen only while two
+of its candidate clusters had not moved apart is left out. It may move points from
+frame to frame, so it only *proposes*; the clusters follow it as far as the evidence
+has decided.
+
+Clusters only split. Every point is decided (in a cluster) or undecided (label -1).
+After each folded frame:
+
+1. Split: a cluster that now holds a non-rigid pair returns all its points to the
+   undecided pool.
+2. Join: an undecided point joins a cluster once that cluster is the only open one
+   among those it may join, it was present with a member, the best partition puts it
+   with all the members, and no *homeless* point (one that every cluster rejects)
+   rigid with it is rejected by that cluster (the two may be a segment that has not
+   moved against the cluster yet). Newcomers of one cluster must be rigid with each
+   other (else the best fitting one enters), so clusters stay mutually rigid.
+3. Form: homeless points, grouped as the best partition groups them (complete linkage
+   within its clusters), found new clusters: each point once no other new group is
+   open for it and no homeless point of another group, rigid with it and itself open
+   for more than its own group, is rejected by its group. Steps 2 and 3 repeat until
    nothing moves.
-3. Undecided points: a point seen in only some folded frames may have no evidence that
-   can choose between its candidate clusters. If two of them did not move apart in
-   the frames where the point is present (no pair between them is non-rigid over
-   those frames alone), it gets label -1 and stays ``ambiguous``. A point present in
-   every folded frame can only be undecided between clusters never seen together.
 
-Sequence. The reference frame alone gives one cluster of all points present in it.
-The partition is recomputed from all the evidence whenever a frame brings a decision
-(a pair newly non-rigid, points present together or compared for the first time, or
-an undecided point seen again) and kept unchanged otherwise, so it stops changing once
-the motion has separated the segments. Non-rigid pairs stay non-rigid, so two points
-once separated by a pair test never share a cluster again, but a point rigid with two
-groups may move between them while the evidence grows. ``refine_only=True`` instead
-only ever splits the clusters it has (each frame re-partitions just the clusters
-holding a non-rigid pair by complete linkage; new points join with the existing
-clusters held fixed; no placement step): a strict refinement sequence, but it commits
-ambiguous points early and, under pixel noise, keeps those mistakes (see the tests).
-Points never present together with another point in a folded frame have label -1.
+A point *may join* a cluster only if none of its members was in a different cluster
+than the point at the previous frame, so each partition of the decided points refines
+the previous one: clusters never merge. A point rejected by every cluster only because
+of that waits in the pool for a frame instead of founding a cluster. A point rigid
+with several clusters stays undecided, label -1 and ``ambiguous``, until the evidence
+rejects all but one; one seen only while the segments were in one relative pose stays
+so for good. The reference frame alone gives one cluster of all points present in it;
+points never present with another have label -1 and are not ambiguous. The result
+depends only on the folded frames and their order: ``cluster_points`` folds them one
+by one exactly as repeated ``update_clusters`` calls would.
 """
 
 from __future__ import annotations
@@ -83,8 +90,6 @@ class ClusteringConfig:
     """a pair is non-rigid once its distances vary more than noise would at this many sigma (chi-square, all frames)"""
     floor_m: float = 0.004
     """change (m) between two frames that flags a pair of noise-free points: covers what the noise model misses"""
-    refine_only: bool = False
-    """True: each frame only splits existing clusters (strict refinement, fragile under noise)"""
     chunk_bytes: int = 256 * 2**20
     """memory budget (bytes) of the (frames, N, N) pair intermediates of one chunk of frames"""
 
@@ -106,14 +111,14 @@ class ClusteringConfig:
 class PointClusters:
     """Rigidity clusters of N points after folding k frames (``frames[0]`` is the reference).
 
-    - ``labels`` (N,) long: cluster index; -1 for a point never present with another, or
-      undecided (its candidate clusters did not move apart while it was seen).
-    - ``ambiguous`` (N,) bool: points rigid with every compared member of a cluster other
-      than their own (near a joint, or seen too little): the label is the better fit;
-      undecided points (label -1) are ambiguous too.
+    - ``labels`` (N,) long: cluster index; -1 for an undecided point (rigid with several
+      clusters so far) or one never present with another.
+    - ``ambiguous`` (N,) bool: undecided points with evidence (label -1), and decided points
+      for which another cluster is open too (near a joint: not rejected by the pair or the
+      joint test, though ruled out when the point was placed).
     - ``clusters`` (S,) tuples of point indices, ascending; clusters ordered by first index.
     - ``parents`` (S,): index of the cluster (in the input of the update that made this
-      result) most of its points came from, -1 for a cluster of newly compared points.
+      result) most of its points came from, -1 for a cluster of points undecided there.
     - Evidence per cluster and folded frame: ``max_deviation`` (S, k) m, the largest
       ``|d(t) - d(anchor)|`` over member pairs present in frame t (NaN: no such pair);
       ``max_ratio`` (S, k), the same pairs' largest ``|d(t) - d(anchor)| / (k s)`` with
@@ -207,7 +212,8 @@ def update_clusters(
     """Fold more frames (an int or a sequence, in order) of the same tracks into clusters.
 
     ``tracks`` must be the tracks the clusters were built from (possibly with more frames)
-    and ``config`` the same; see the module docstring for what may change between calls.
+    and ``config`` the same. The clusters of the result refine those of ``clusters`` (see
+    the module docstring); undecided points may join them.
     """
     config = config or ClusteringConfig()
     if not isinstance(clusters, PointClusters):
@@ -229,23 +235,18 @@ def update_clusters(
     state = _PairState(*(getattr(clusters, k).to(dev, dt if k != "pair_frames" else None) for k in _PairState.FIELDS))
     all_frames = (*clusters.frames, *frames)
     series = _Series.of(tracks, all_frames, config)
-    quantiles = _chi2_quantiles(len(all_frames), config.threshold_sigmas, dev, dt)
+    # the joint test has up to k frames x N members of degrees of freedom
+    quantiles = _chi2_quantiles(len(all_frames) * max(N, 1), config.threshold_sigmas, dev, dt)
 
-    undecided = clusters.ambiguous.to(dev) & (labels < 0)
     per_frame = max(1, config.chunk_bytes // max(1, 48 * N * N * tracks.points.element_size()))
-    ratio = state.ratio
-    link = _link(ratio, torch.isfinite(state.anchor))
+    link = _link(state.ratio, torch.isfinite(state.anchor))
     done = len(clusters.frames)
     for s in range(0, len(frames), per_frame):
         chunk = frames[s : s + per_frame]
         state, ratios, together = _fold(series, done, len(chunk), state, quantiles, config)
         for t in range(len(chunk)):  # the partition follows the evidence frame by frame
-            before, ratio = (ratio, link), ratios[t]
-            link = _link(ratio, together[t])
-            if config.refine_only:
-                labels = _enter(_split(labels, link), link)
-            elif _decides(*before, ratio, link) or bool((undecided & series.present[done + t]).any()):
-                labels, undecided = _partition(link, series, done + t + 1, quantiles, config)
+            link = _link(ratios[t], together[t])
+            labels = _step(labels, link, series, done + t + 1, quantiles, config)
         done += len(chunk)
         del ratios, together
 
@@ -273,9 +274,10 @@ def update_clusters(
             r = torch.tensor(rows, device=dev)[:, None]
             c = torch.tensor(part, device=dev)[None, :]
             max_dev[r, c], max_ratio[r, c], present[r, c] = ev
-    fits = _fits(link, labels)
-    own = labels[:, None] == torch.arange(fits.shape[1], device=dev)
-    ambiguous = ((fits & ~own).any(1) & (labels >= 0)) | (undecided & (labels < 0))
+    decided = labels >= 0
+    fit, together = _fit(link, labels, decided, series, k, quantiles, config)
+    own = labels[:, None] == torch.arange(fit.shape[1], device=dev)
+    ambiguous = torch.where(decided, ((fit <= 1) & together & ~own).any(1), torch.isfinite(link).any(1))
     return PointClusters(
         labels=labels, ambiguous=ambiguous, clusters=groups, parents=parents, frames=all_frames,
         max_deviation=max_dev, max_ratio=max_ratio, members_present=present, anchor=state.anchor,
@@ -415,11 +417,11 @@ def _fold(series: _Series, start: int, m: int, state: _PairState, quantiles, con
 def _linkage(ratio: torch.Tensor, node: torch.Tensor | None = None, fixed: torch.Tensor | None = None):
     """Complete linkage of items (M,) starting from groups ``node`` (M,) in 0..G-1, cut at ratio 1.
 
-    ``ratio`` (M, M), NaN where unknown; ``fixed`` (G,) bool marks groups that may not
+    ``ratio`` (M, M), NaN where unknown (inf: kept apart); ``fixed`` (G,) bool marks groups that may not
     merge with one another. ``node`` None: every item starts alone, none fixed. Returns
     the final group of every item (M,), in 0..G-1.
     """
-    known = torch.isfinite(ratio)
+    known = ~torch.isnan(ratio)
     r = torch.where(known, ratio, float("-inf"))
     M = r.shape[0]
     if node is None:
@@ -475,12 +477,19 @@ def _link(ratio: torch.Tensor, together: torch.Tensor) -> torch.Tensor:
     return torch.where(torch.isfinite(ratio), ratio, torch.where(together, 0.0, float("nan")))
 
 
-def _decides(ratio_before, link_before, ratio, link) -> bool:
-    """Whether a frame brought a decision: new pairs together, first comparisons, new non-rigid pairs
-    (the caller adds: an undecided point seen again)."""
-    together = torch.isfinite(link_before) != torch.isfinite(link)
-    compared = torch.isfinite(ratio_before).any(1) != torch.isfinite(ratio).any(1)
-    return bool(together.any() or compared.any() or ((ratio > 1) != (ratio_before > 1)).any())
+def _members(labels: torch.Tensor, G: int) -> torch.Tensor:
+    """(G, M) the point indices of each cluster, ascending, padded with -1 (M the largest cluster)."""
+    ok = labels >= 0
+    order = torch.argsort(torch.where(ok, labels, G), stable=True)
+    lab = labels[order]
+    counts = torch.bincount(labels[ok], minlength=G)
+    M = int(counts.max()) if G else 0
+    starts = torch.cumsum(counts, 0) - counts
+    n_ok = int(ok.sum())
+    slot = torch.arange(n_ok, device=labels.device) - starts[lab[:n_ok]]
+    out = torch.full((G, max(M, 1)), -1, dtype=torch.long, device=labels.device)
+    out[lab[:n_ok], slot] = order[:n_ok]
+    return out
 
 
 def _regroup(link: torch.Tensor) -> torch.Tensor:
@@ -563,21 +572,6 @@ def _dissolve(link: torch.Tensor, labels: torch.Tensor, fits: torch.Tensor, scor
     return None
 
 
-def _members(labels: torch.Tensor, G: int) -> torch.Tensor:
-    """(G, M) the point indices of each cluster, ascending, padded with -1 (M the largest cluster)."""
-    ok = labels >= 0
-    order = torch.argsort(torch.where(ok, labels, G), stable=True)
-    lab = labels[order]
-    counts = torch.bincount(labels[ok], minlength=G)
-    M = int(counts.max()) if G else 0
-    starts = torch.cumsum(counts, 0) - counts
-    n_ok = int(ok.sum())
-    slot = torch.arange(n_ok, device=labels.device) - starts[lab[:n_ok]]
-    out = torch.full((G, max(M, 1)), -1, dtype=torch.long, device=labels.device)
-    out[lab[:n_ok], slot] = order[:n_ok]
-    return out
-
-
 def _fit_scores(series: _Series, k: int, labels: torch.Tensor, fits: torch.Tensor, config: ClusteringConfig):
     """(N, G) how badly each point fits each cluster it is rigid with, inf elsewhere.
 
@@ -598,36 +592,6 @@ def _fit_scores(series: _Series, k: int, labels: torch.Tensor, fits: torch.Tenso
     z = torch.cat([_gls_score(series, k, p[s : s + per], members[s : s + per]) for s in range(0, p.numel(), per)])
     out[p, g] = z
     return out
-
-
-def _gls_score(series: _Series, k: int, p: torch.Tensor, members: torch.Tensor) -> torch.Tensor:
-    """(Q,) the fit score of points p (Q,) to member sets (Q, M) (-1 padded) over k frames."""
-    t = slice(0, k)
-    X, cov, pres = series.X[t], series.cov[t], series.present[t]
-    valid = members >= 0
-    mem = members.clamp_min(0)
-    obs = pres[:, p, None] & pres[:, mem] & valid  # (k, Q, M)
-    diff = X[:, p, None, :] - X[:, mem]  # (k, Q, M, 3)
-    d = diff.norm(dim=-1)
-    u = diff / d.clamp_min(torch.finfo(d.dtype).tiny)[..., None]
-    shared = torch.einsum("tqmi,tqij,tqnj->tqmn", u, cov[:, p], u)  # p's noise, common to all its distances
-    own = torch.einsum("tqmi,tqmij,tqmj->tqm", u, cov[:, mem], u) + series.floor_var
-    S = shared + torch.diag_embed(own)
-    pair = obs[..., :, None] & obs[..., None, :]
-    eye = torch.eye(S.shape[-1], dtype=S.dtype, device=S.device)
-    P = torch.where(pair, torch.linalg.inv(torch.where(pair, S, eye)), 0.0)  # precision of the observed block
-    # offsets from the first observed distance of each member (float32 accuracy)
-    first = obs.to(torch.uint8).argmax(0)  # (Q, M)
-    ref = d.gather(0, first[None]).squeeze(0)
-    delta = torch.where(obs, d - ref, 0.0)
-    seen = obs.any(0)
-    A = P.sum(0) + torch.diag_embed((~seen).to(P.dtype))  # members never observed: a decoupled unknown
-    b = torch.einsum("tqmn,tqn->qm", P, delta)
-    level = torch.linalg.solve(A, b)  # (Q, M) the constant distances (minus ref) that fit best
-    r = torch.where(obs, delta - level, 0.0)
-    chi2 = torch.einsum("tqm,tqmn,tqn->q", r, P, r)
-    dof = (obs.sum((0, 2)) - seen.sum(1)).to(chi2.dtype)
-    return torch.where(dof > 0, (chi2 - dof) / (2 * dof).clamp_min(1).sqrt(), 0.0)
 
 
 def _undecided(series: _Series, k: int, labels: torch.Tensor, fits: torch.Tensor, quantiles,
@@ -668,47 +632,197 @@ def _apart(series: _Series, k: int, p: torch.Tensor, one: torch.Tensor, two: tor
     return (torch.nan_to_num(ratio, nan=0.0) > 1).flatten(2).any(2).any(0)
 
 
+def _fits(ratio: torch.Tensor, part: torch.Tensor) -> torch.Tensor:
+    """(M, G) whether each item is rigid with every compared member of group g (and compared with one).
+
+    ``ratio`` (M, M) NaN where unknown; ``part`` (M,) group 0..G-1 of each item, -1 for none.
+    """
+    G = int(part.max()) + 1 if part.numel() else 0
+    M = part.shape[0]
+    if G == 0:
+        return torch.zeros(M, 0, dtype=torch.bool, device=ratio.device)
+    cols = part.clamp_min(0)[None, :].expand(M, -1).contiguous()
+    known = torch.isfinite(ratio) & (part >= 0)[None, :]
+    worst = torch.full((M, G), float("-inf"), device=ratio.device, dtype=ratio.dtype).scatter_reduce(
+        1, cols, torch.where(known, ratio, float("-inf")), "amax")
+    return (worst > float("-inf")) & (worst <= 1)
+
+
+def _step(labels: torch.Tensor, link: torch.Tensor, series: _Series, k: int, quantiles, config: ClusteringConfig):
+    """Labels (N,) after the k-th folded frame from those before (N,): split, then join and form
+    until nothing moves (see the module docstring). ``link`` (N, N) the pair ratios, NaN: no
+    evidence."""
+    N = labels.shape[0]
+    rows = torch.arange(N, device=labels.device)
+    decided = labels >= 0
+    # points of two clusters never share one in the next partition: as if non-rigid
+    apart = decided[:, None] & decided[None, :] & (labels[:, None] != labels[None, :])
+    barred = torch.where(apart, float("inf"), link)
+    same = (labels[:, None] == labels[None, :]) & decided[:, None]
+    broken = labels[(same & (link > 1)).any(1)]
+    labels = _compact(torch.where(torch.isin(labels, broken), -1, labels))
+    evidence = torch.isfinite(link).any(1)
+    best, _ = _partition(link, series, k, quantiles, config)
+    for _ in range(N + 1):  # rounds: each decides at least one point, or ends the loop
+        pool = (labels < 0) & evidence
+        if not bool(pool.any()):
+            break
+        fit, together = _fit(barred, labels, pool, series, k, quantiles, config)
+        G = fit.shape[1]
+        candidates = fit <= 1
+        count = candidates.sum(1)
+        target = candidates.to(torch.uint8).argmax(1) if G else torch.zeros_like(labels)
+        join = pool & (count == 1) & together[rows, target] if G else torch.zeros_like(pool)
+        join &= ~_challenged(barred, (pool & (count == 0))[None, :], candidates, target)
+        if G and bool(join.any()):  # the best partition must put p with all of the target's members
+            cols = labels.clamp_min(0)[None, :].expand(N, -1).contiguous()
+            differ = (labels >= 0)[None, :] & (best[:, None] != best[None, :])
+            against = torch.zeros(N, G, dtype=torch.uint8, device=labels.device).scatter_reduce(
+                1, cols, differ.to(torch.uint8), "amax").bool()
+            join &= (best >= 0) & ~against[rows, target]
+        if bool(join.any()):
+            # newcomers of one cluster must be rigid with each other too, else only the best fit enters
+            co = join[:, None] & join[None, :] & (target[:, None] == target[None, :])
+            clash = join & (co & (barred > 1)).any(1)
+            crowded = torch.zeros(G, dtype=torch.bool, device=labels.device).index_fill(0, target[clash], True)
+            score = torch.where(join & crowded[target], fit[rows, target], float("inf"))
+            least = torch.full((G,), float("inf"), device=fit.device, dtype=fit.dtype).scatter_reduce(
+                0, target, score, "amin")
+            tied = torch.where(torch.isfinite(score) & (score == least[target]), rows, N)
+            first = torch.full((G,), N, dtype=torch.long, device=labels.device).scatter_reduce(0, target, tied, "amin")
+            enter = join & (~crowded[target] | (first[target] == rows))
+            labels = torch.where(enter, target, labels)
+            continue
+        # a point kept from a cluster by apartness alone waits for the next frame rather than
+        # found a cluster that could never merge with the one it fits
+        homeless = pool & (count == 0)
+        if bool(homeless.any()) and G:
+            homeless &= ~(_fit(link, labels, homeless, series, k, quantiles, config)[0] <= 1).any(1)
+        formed = _form(barred, labels, best, homeless & (best >= 0), series, k, quantiles, config)
+        if formed is None:
+            break
+        labels = formed
+    return labels
+
+
+def _form(link: torch.Tensor, labels: torch.Tensor, best: torch.Tensor, rows: torch.Tensor, series: _Series, k: int,
+          quantiles, config: ClusteringConfig):
+    """Labels (N,) with new clusters of the points ``rows`` (N,) bool that no cluster can take,
+    or None if none is decided: grouped as the best partition ``best`` (N,) groups them (kept
+    apart where ``link`` is above 1), each decided into its group once no other is open for it
+    and no point of another group challenges it."""
+    items = rows.nonzero().squeeze(1)
+    if items.numel() == 0:
+        return None
+    group = torch.full_like(labels, -1)
+    sub = torch.where(best[items][:, None] == best[items][None, :], link[items][:, items], float("inf"))
+    group[items] = _linkage(sub)
+    group = _compact(group)
+    fit, _ = _fit(link, group, rows, series, k, quantiles, config)
+    candidates = fit <= 1
+    own = group[:, None] == torch.arange(fit.shape[1], device=labels.device)
+    alone = rows & ~(candidates & ~own).any(1)  # no other group is open for it
+    # a challenger that belongs to its own group as firmly does not hold the point back
+    others = rows[None, :] & ~alone[None, :] & (group[:, None] != group[None, :])
+    decided = alone & ~_challenged(link, others, candidates, group.clamp_min(0))
+    if not bool(decided.any()):
+        return None
+    top = int(labels.max()) + 1 if labels.numel() else 0
+    return _compact(torch.where(decided, top + group, labels))
+
+
+def _challenged(link: torch.Tensor, others: torch.Tensor, candidates: torch.Tensor, target: torch.Tensor):
+    """(N,) points p with a point q (``others`` (N, N) bool: the q that may challenge each p) rigid
+    with p, for which p's target cluster (target (N,)) is not open (candidates (N, G)): p and q
+    may be one segment that has not moved against the target yet, so p waits."""
+    N = link.shape[0]
+    if candidates.shape[1] == 0:
+        return torch.zeros(N, dtype=torch.bool, device=link.device)
+    rigid = (link <= 1) & others & ~torch.eye(N, dtype=torch.bool, device=link.device)
+    return (rigid & ~candidates[:, target].T).any(1)
+
+
+def _compact(labels: torch.Tensor) -> torch.Tensor:
+    """Labels (N,) renumbered 0..G-1 in the order of the old numbers, -1 kept: no empty cluster."""
+    ok = labels >= 0
+    out = torch.full_like(labels, -1)
+    out[ok] = labels[ok].unique(return_inverse=True)[1]
+    return out
+
+
+def _gls_score(series: _Series, k: int, p: torch.Tensor, members: torch.Tensor) -> torch.Tensor:
+    """(Q,) the fit score ``(chi2 - dof) / sqrt(2 dof)`` of points p (Q,) to member sets (Q, M)
+    (-1 padded) over k frames (0 without a degree of freedom): ~N(0, 1) where p fits."""
+    chi2, dof = _gls_chi2(series, k, p, members)
+    dof = dof.to(chi2.dtype)
+    return torch.where(dof > 0, (chi2 - dof) / (2 * dof).clamp_min(1).sqrt(), 0.0)
+
+
+def _fit(link: torch.Tensor, labels: torch.Tensor, rows: torch.Tensor, series: _Series, k: int, quantiles,
+         config: ClusteringConfig):
+    """(N, G) how each point of ``rows`` (N,) bool fits each cluster (labels (N,) in 0..G-1), and
+    (N, G) whether it was ever present with a member.
+
+    The fit is inf where a pair with a member is above 1 (and for points not in rows), else
+    the joint test's ``sqrt(chi2 / q(dof))`` (0 without a degree of freedom): open <= 1.
+    A point is left out of its own cluster; a cluster never present with it stays open.
+    """
+    N = labels.shape[0]
+    G = int(labels.max()) + 1 if N else 0
+    if G == 0:
+        return (torch.zeros(N, 0, device=link.device, dtype=link.dtype),
+                torch.zeros(N, 0, dtype=torch.bool, device=link.device))
+    cols = labels.clamp_min(0)[None, :].expand(N, -1).contiguous()
+    known = ~torch.isnan(link) & (labels >= 0)[None, :]
+    worst = torch.full((N, G), float("-inf"), device=link.device, dtype=link.dtype).scatter_reduce(
+        1, cols, torch.where(known, link, float("-inf")), "amax")  # (N, G)
+    fit = torch.full((N, G), float("inf"), device=link.device, dtype=link.dtype)
+    p, g = (rows[:, None] & (worst <= 1)).nonzero(as_tuple=True)  # (Q,) the pairs the joint test decides
+    if p.numel():
+        members = _members(labels, G)[g]  # (Q, M)
+        members = torch.where(members == p[:, None], -1, members)
+        M = members.shape[1]
+        per = max(1, config.chunk_bytes // max(1, 24 * k * M * (M + 3) * series.X.element_size()))
+        chi2, dof = map(torch.cat, zip(*(_gls_chi2(series, k, p[s : s + per], members[s : s + per])
+                                         for s in range(0, p.numel(), per)), strict=True))
+        fit[p, g] = (chi2 / quantiles[dof.clamp(0, quantiles.shape[0] - 1)]).sqrt()
+    return fit, worst > float("-inf")
+
+
+def _gls_chi2(series: _Series, k: int, p: torch.Tensor, members: torch.Tensor):
+    """(Q,) the joint chi-square of points p (Q,) against member sets (Q, M) (-1 padded) over k
+    frames, and its (Q,) degrees of freedom (observed distances less the M constants fitted)."""
+    t = slice(0, k)
+    X, cov, pres = series.X[t], series.cov[t], series.present[t]
+    valid = members >= 0
+    mem = members.clamp_min(0)
+    obs = pres[:, p, None] & pres[:, mem] & valid  # (k, Q, M)
+    diff = X[:, p, None, :] - X[:, mem]  # (k, Q, M, 3)
+    d = diff.norm(dim=-1)
+    u = diff / d.clamp_min(torch.finfo(d.dtype).tiny)[..., None]
+    shared = torch.einsum("tqmi,tqij,tqnj->tqmn", u, cov[:, p], u)  # p's noise, common to all its distances
+    own = torch.einsum("tqmi,tqmij,tqmj->tqm", u, cov[:, mem], u) + series.floor_var
+    S = shared + torch.diag_embed(own)
+    pair = obs[..., :, None] & obs[..., None, :]
+    eye = torch.eye(S.shape[-1], dtype=S.dtype, device=S.device)
+    P = torch.where(pair, torch.linalg.inv(torch.where(pair, S, eye)), 0.0)  # precision of the observed block
+    # offsets from the first observed distance of each member (float32 accuracy)
+    first = obs.to(torch.uint8).argmax(0)  # (Q, M)
+    ref = d.gather(0, first[None]).squeeze(0)
+    delta = torch.where(obs, d - ref, 0.0)
+    seen = obs.any(0)
+    A = P.sum(0) + torch.diag_embed((~seen).to(P.dtype))  # members never observed: a decoupled unknown
+    b = torch.einsum("tqmn,tqn->qm", P, delta)
+    level = torch.linalg.solve(A, b)  # (Q, M) the constant distances (minus ref) that fit best
+    r = torch.where(obs, delta - level, 0.0)
+    chi2 = torch.einsum("tqm,tqmn,tqn->q", r, P, r)
+    return chi2, obs.sum((0, 2)) - seen.sum(1)
+
+
 def _majority(old: torch.Tensor) -> int:
     """The most common non-negative label of ``old`` (lowest on ties), -1 if none."""
     old = old[old >= 0]
     return int(torch.bincount(old).argmax()) if old.numel() else -1
-
-
-def _split(labels: torch.Tensor, ratio: torch.Tensor) -> torch.Tensor:
-    """Re-partition every cluster holding a pair that is no longer rigid (labels (N,))."""
-    same = (labels[:, None] == labels[None, :]) & (labels[:, None] >= 0)
-    broken = labels[(same & (ratio > 1)).any(1)].unique()
-    if broken.numel() == 0:
-        return labels
-    labels = labels.clone()
-    top = int(labels.max()) + 1
-    for c in broken.tolist():  # a loop over broken clusters
-        members = (labels == c).nonzero().squeeze(1)
-        sub = ratio[members][:, members]
-        _, part = _linkage(sub).unique(return_inverse=True)
-        labels[members] = torch.where(part == 0, c, top + part - 1)
-        top += int(part.max())
-    return labels
-
-
-def _enter(labels: torch.Tensor, ratio: torch.Tensor) -> torch.Tensor:
-    """Let points with label -1 now present with another join clusters or form new ones."""
-    entering = (labels < 0) & torch.isfinite(ratio).any(1)
-    if not bool(entering.any()):
-        return labels
-    _, old = labels.unique(return_inverse=True)
-    old = old - 1  # label -1 comes first: existing clusters 0..G0-1, unlabelled -1
-    G0 = int(old.max()) + 1 if old.numel() else 0
-    items = ((labels >= 0) | entering).nonzero().squeeze(1)
-    E = int(entering.sum())
-    node = old[items].clone()
-    node[entering[items]] = G0 + torch.arange(E, device=labels.device)
-    fixed = torch.arange(G0 + E, device=labels.device) < G0
-    group = _linkage(ratio[items][:, items], node, fixed)
-    out = labels.clone()
-    _, group = group.unique(return_inverse=True)
-    out[items] = group + int(labels.max()) + 1  # fresh ids; _canonical renumbers
-    return out
 
 
 def _canonical(labels: torch.Tensor):
@@ -756,17 +870,3 @@ def _evidence(series: _Series, cols: list[int], groups: list[tuple[int, ...]], s
     return out[0], out[1], count.T
 
 
-def _fits(ratio: torch.Tensor, part: torch.Tensor) -> torch.Tensor:
-    """(M, G) whether each item is rigid with every compared member of group g (and compared with one).
-
-    ``ratio`` (M, M) NaN where unknown; ``part`` (M,) group 0..G-1 of each item, -1 for none.
-    """
-    G = int(part.max()) + 1 if part.numel() else 0
-    M = part.shape[0]
-    if G == 0:
-        return torch.zeros(M, 0, dtype=torch.bool, device=ratio.device)
-    cols = part.clamp_min(0)[None, :].expand(M, -1).contiguous()
-    known = torch.isfinite(ratio) & (part >= 0)[None, :]
-    worst = torch.full((M, G), float("-inf"), device=ratio.device, dtype=ratio.dtype).scatter_reduce(
-        1, cols, torch.where(known, ratio, float("-inf")), "amax")
-    return (worst > float("-inf")) & (worst <= 1)

@@ -62,11 +62,17 @@ class HullConfig:
     """Pixels added around a cell's projected footprint against float rounding (lens curvature is added per cell)."""
     chunk_bytes: int = 256 * 2**20
     """Memory budget of the largest intermediate, in bytes."""
+    supersample: int = 4
+    """``occupancy_fractions``: sub-samples per voxel edge (s^3 per voxel); a voxel's fraction is their share inside."""
+    fractions: bool = True
+    """The pipeline also carves every voxel's inside fraction, and the motion searches score against it."""
 
     def __post_init__(self):
         if not (isinstance(self.voxel_size, (int, float)) and self.voxel_size > 0 and math.isfinite(self.voxel_size)):
             raise ConfigError(f"hull.voxel_size: expected a positive finite number, got {self.voxel_size!r}")
-        for name, low in (("max_disagreeing_views", 0), ("min_views", 1), ("coarse_factor", 1)):
+        if not isinstance(self.fractions, bool):
+            raise ConfigError(f"hull.fractions: expected true or false, got {self.fractions!r}")
+        for name, low in (("max_disagreeing_views", 0), ("min_views", 1), ("coarse_factor", 1), ("supersample", 1)):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise ConfigError(f"hull.{name}: expected an integer >= {low}, got {value!r}")
@@ -119,6 +125,57 @@ def carve(cameras: Cameras, silhouettes: torch.Tensor, grid: VoxelGrid,
     """
     occupancy, _ = _carve_coarse_to_fine(cameras, silhouettes, grid, config)
     return occupancy
+
+
+def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: VoxelGrid,
+                        config: HullConfig = HullConfig(), supersample: int | None = None) -> torch.Tensor:
+    """Anti-aliased visual hull: the fraction of each voxel inside it, in [0, 1].
+
+    Silhouettes (C, H, W) or (F, C, H, W) bool -> fractions (X, Y, Z) or (F, X, Y, Z)
+    float32 on the silhouettes' device. Each voxel is split into s^3 sub-voxels, s =
+    ``supersample`` (default ``config.supersample``), judged by the occupancy rule at their
+    centres (the voxels of ``grid.subdivide(s)``): the fraction is the share occupied, equal
+    to ``carve_dense`` on the subdivided grid average-pooled by s. Voxels are the cells of
+    ``carve``'s cell test, so only those it cannot settle (the surface band) are carved sub-voxel
+    by sub-voxel, and the subdivided grid is never held in memory. ``supersample=1`` gives
+    ``carve`` as 0.0 / 1.0.
+    """
+    s = config.supersample if supersample is None else supersample
+    if not isinstance(s, int) or isinstance(s, bool) or s < 1:
+        raise ConfigError(f"supersample: expected an integer >= 1, got {s!r}")
+    if not isinstance(grid, VoxelGrid):
+        raise ShapeError(f"grid: expected a torchseg.VoxelGrid, got {type(grid).__name__}")
+    fine = grid.subdivide(s)
+    rig, sil, single = _prepare(cameras, silhouettes, fine, config)
+    dev = sil.device
+    F = sil.shape[0]
+    out = torch.zeros(F, grid.numel, dtype=torch.float32, device=dev)
+    offsets = _unravel(torch.arange(s**3, device=dev), (s, s, s))  # (s^3, 3) sub-voxels of a voxel
+    for frames in _frame_batches(sil, config):
+        Fb = frames.stop - frames.start
+        sat = _summed_area(sil[frames])
+        undecided = torch.zeros(grid.numel, dtype=torch.bool, device=dev)
+        for cells_x in _slabs(rig, fine, s, frames, config):
+            index, occupied, empty, _ = _classify_cells(rig, sat, fine, s, cells_x, config)
+            out[frames, index] = occupied.to(torch.float32)
+            undecided[index] = ~(occupied | empty).all(0)
+        flat_sil = sil[frames].reshape(Fb, -1)
+        todo = undecided.nonzero()[:, 0]  # (M,) flat voxel indices
+        todo_ijk = _unravel(todo, grid.shape)
+        step = max(1, _voxels_per_chunk(config, rig.C, Fb, rig.dtype) // s**3)
+        for start in range(0, len(todo), step):
+            ijk = (todo_ijk[start:start + step, None, :] * s + offsets).reshape(-1, 3)  # (m s^3, 3) sub-voxels
+            inside = _voxel_occupancy(rig, flat_sil, fine, ijk).view(Fb, -1, s**3)
+            out[frames, todo[start:start + step]] = inside.sum(-1, dtype=torch.int32).to(torch.float32) / s**3
+    out = out.reshape(F, *grid.shape)
+    return out[0] if single else out
+
+
+def visual_hull_fractions(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig()) -> torch.Tensor:
+    """``occupancy_fractions`` of every frame of ``scene`` on ``grid``: (F, X, Y, Z) float32 in [0, 1]."""
+    if not isinstance(scene, Scene):
+        raise ShapeError(f"scene: expected a torchseg.Scene, got {type(scene).__name__}")
+    return occupancy_fractions(scene.cameras, scene.silhouettes, grid, config)
 
 
 def visual_hulls(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig()) -> torch.Tensor:

@@ -56,7 +56,7 @@ class MotionSearchConfig:
     fine_mode: str = "trilinear"
     """Score of the stencil (fine) stages and of ``refine_motion``: "nearest" or "trilinear"."""
     fine_blur_voxels: float = 0.5
-    """Gaussian blur (voxels) of target and reference hull for the fine score; 0: none."""
+    """Gaussian blur (voxels) of a bool target and reference hull for the fine score; 0: none (fractions: never)."""
     backend: str = "eager"
     """Nearest-score kernel: "eager", or "compiled" (torch.compile: 3-5x faster, 5-30 s once per process)."""
     chunk_bytes: int = DEFAULT_CHUNK_BYTES
@@ -497,9 +497,10 @@ def _stencil_free(scorer, motion: RigidMotion, rot_step: float, trans_step: floa
 class _Scorer:
     """A band (region plus its empty shell) and a target prepared once, scored two ways.
 
-    Coarse: ``score_mode`` on the target as given. Fine: ``fine_mode`` on the target blurred
+    Coarse: ``score_mode`` on the target as given. Fine: ``fine_mode`` on a bool target blurred
     by ``fine_blur_voxels``, against the reference hull blurred the same way (sampled at the
-    band points), so the fine score compares two smooth fields.
+    band points), so the fine score compares two smooth fields; a float target (fractions)
+    is scored as given against the reference fractions.
     """
 
     def __init__(self, region, target, grid: VoxelGrid, config: MotionSearchConfig, weights, ref_hull):
@@ -515,7 +516,8 @@ class _Scorer:
         else:
             self.sub = coarse.region(points[::stride], None if weights is None else weights[::stride],
                                      values[::stride])
-        sigma = config.fine_blur_voxels
+        # fractions are already smooth below the voxel size; blurring them only loses detail
+        sigma = config.fine_blur_voxels if target.dtype == torch.bool else 0.0
         if sigma > 0:
             fine = OccupancyTarget(_blur(target, sigma, dtype), grid.origin, grid.voxel_size, dtype=dtype)
             if ref_hull is not None:

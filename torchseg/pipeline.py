@@ -64,6 +64,7 @@ def run(scene: Scene, config: Config | None = None, progress: Progress | None = 
         grid = hull.scene_grid(scene, config.hull)
         hulls = hull.visual_hulls(scene, grid, config.hull)  # (F, X, Y, Z)
         grid, hulls = hull.crop_to_occupied(grid, hulls)
+        fractions = hull.visual_hull_fractions(scene, grid, config.hull) if config.hull.fractions else None
     progress("hull", 1, 1)
 
     with _timed(timings, "triangulation"):
@@ -72,13 +73,15 @@ def run(scene: Scene, config: Config | None = None, progress: Progress | None = 
 
     with _timed(timings, "segmentation"):
         clusters = clustering.cluster_points(tracks, [], ref, config.clustering)
-        state = segmentation.start(hulls[ref], grid, tracks, ref, clusters.clusters)
+        state = segmentation.start(hulls[ref], grid, tracks, ref, clusters.clusters,
+                                   fractions[ref] if fractions is not None else None)
         history = []
         order = segmentation.frame_order(F, ref)
         for done, k in enumerate(order, start=1):
             t0 = time.perf_counter()
             clusters = clustering.update_clusters(clusters, tracks, k, config.clustering)
-            state = segmentation.fold_frame(state, k, hulls[k], clusters.clusters, config.segmentation, config.motion)
+            state = segmentation.fold_frame(state, k, hulls[k], clusters.clusters, config.segmentation, config.motion,
+                                            fractions[k] if fractions is not None else None)
             history.append({"frame": k, **segmentation.counts(state), "seconds": time.perf_counter() - t0})
             progress("segmentation", done, len(order))
         seg = segmentation.relabel(segmentation.finish(state, F, config.segmentation))

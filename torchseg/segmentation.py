@@ -8,7 +8,9 @@ mostly inconsistent are taken as a failed motion estimate and skipped, so one ba
 cannot erase a segment), restricted to the connected components that hold the segment's
 seeds (the voxels at its observation points). Masks only shrink as frames accrue, so the
 region claimed by two segments near a joint shrinks. Labels (FORMAT.md): -1 outside the
-hull, 0 unassigned, -2 ambiguous, k >= 1 segment k.
+hull, 0 unassigned, -2 ambiguous, k >= 1 segment k. Past the paper, a final resolution
+gives every hull voxel one segment: the assignment under which the segments, moved by
+their motions, best rebuild every folded frame's hull (``_resolve``).
 
 The state is kept per segment as its motion history; masks are recomputed from that
 history after each fold, from per-(segment, frame) consistency rows that are cached,
@@ -57,8 +59,14 @@ class SegmentationConfig:
     """... and of at least this fraction of the reference hull"""
     max_new_segments: int = 8
     """at most this many segments are created from unclaimed volume over a run"""
+    resolution_iterations: int = 100
+    """exponentiated-gradient steps of the final resolution (segments rebuilding every frame's hull)"""
+    resolution_step: float = 3.0
+    """step size of those iterations (in log-assignment per unit of coverage residual)"""
+    resolution_smoothness: float = 0.1
+    """weight of the resolution's smoothness term (neighbouring voxels alike), relative to the coverage term"""
     chunk_bytes: int = 256 * 2**20
-    """memory budget (bytes) of the batched voxel-consistency test"""
+    """memory budget (bytes) of the batched voxel-consistency test and of the resolution's splats"""
 
     def __post_init__(self):
         if self.refine_motions not in REFINE_CHOICES:
@@ -66,11 +74,13 @@ class SegmentationConfig:
                               f"got {self.refine_motions!r}")
         if self.connectivity not in (6, 18, 26):
             raise ConfigError(f"segmentation.connectivity: expected one of (6, 18, 26), got {self.connectivity!r}")
-        for name in ("tolerance_voxels", "min_region_voxels", "max_new_segments", "chunk_bytes"):
+        for name in ("tolerance_voxels", "min_region_voxels", "max_new_segments", "resolution_iterations",
+                     "chunk_bytes"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ConfigError(f"segmentation.{name}: expected an integer >= 0, got {v!r}")
-        for name in ("seed_radius_voxels", "min_core_consistency", "new_segment_volume", "new_segment_fraction"):
+        for name in ("seed_radius_voxels", "min_core_consistency", "new_segment_volume", "new_segment_fraction",
+                     "resolution_step", "resolution_smoothness"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
                 raise ConfigError(f"segmentation.{name}: expected a finite number >= 0, got {v!r}")
@@ -92,6 +102,8 @@ class Segment:
     """(V,) bool: the hull voxels at its points (or its origin region), which seed its mask"""
     origin: torch.Tensor | None = None
     """(V,) bool over the reference hull voxels: the unclaimed region a point-less segment was found as"""
+    guesses: dict[int, RigidMotion] = field(default_factory=dict)
+    """frame -> motion of the segment this one came from (a split or a joined point), a start for its searches"""
 
 
 @dataclass
@@ -120,6 +132,8 @@ class SegmentationState:
     """frame -> hull (X, Y, Z) bool of each folded frame"""
     targets: dict = field(default_factory=dict)
     """frame -> ``tolerance_table`` of that hull"""
+    occupancy: dict = field(default_factory=dict)
+    """frame -> (X, Y, Z) float fraction of each voxel inside the hull, the motion searches' target, where given"""
 
     @property
     def claims(self) -> torch.Tensor:
@@ -137,7 +151,7 @@ class Segmentation:
     membership: torch.Tensor
     """(S, X, Y, Z) bool candidate masks, in the order of ``segment_ids``"""
     resolved: torch.Tensor
-    """(X, Y, Z) int16: every hull voxel's most consistent segment (-1 outside)"""
+    """(X, Y, Z) int16: every hull voxel's segment from the resolution (-1 outside; see ``_resolve``)"""
     confidence: torch.Tensor
     """(X, Y, Z) float32 in [0, 1]: the margin by which that segment wins"""
     segment_ids: tuple[int, ...]
@@ -169,22 +183,32 @@ def frame_order(frames: int, reference_frame: int) -> list[int]:
 
 
 def start(ref_hull: torch.Tensor, grid: VoxelGrid, tracks: Tracks, reference_frame: int,
-          clusters: tuple[tuple[int, ...], ...]) -> SegmentationState:
-    """The state before any frame is folded: one segment per point cluster, claiming the hull."""
+          clusters: tuple[tuple[int, ...], ...], ref_occupancy: torch.Tensor | None = None) -> SegmentationState:
+    """The state before any frame is folded: one segment per point cluster, claiming the hull.
+
+    ref_occupancy (X, Y, Z) float, optional: the reference hull's inside fractions
+    (``hull.occupancy_fractions``), which the motion searches then score against.
+    """
     index = ref_hull.nonzero()
     state = SegmentationState(
         grid=grid, reference_frame=reference_frame, ref_hull=ref_hull, hull_index=index,
         hull_points=grid.index_to_world(index.to(tracks.points.dtype)), tracks=tracks, segments=[],
         folded=[reference_frame], masks=torch.zeros(0, index.shape[0], dtype=torch.bool, device=ref_hull.device),
     )
+    if ref_occupancy is not None:
+        state.occupancy[reference_frame] = ref_occupancy
     for points in clusters:
         _add_segment(state, points)
     return state
 
 
 def fold_frame(state: SegmentationState, frame: int, hull: torch.Tensor, clusters: tuple[tuple[int, ...], ...],
-               config: SegmentationConfig, motion_config: MotionSearchConfig) -> SegmentationState:
+               config: SegmentationConfig, motion_config: MotionSearchConfig,
+               occupancy: torch.Tensor | None = None) -> SegmentationState:
     """Fold frame ``frame`` (its hull (X, Y, Z) bool and the updated point clusters) into the state.
+
+    occupancy (X, Y, Z) float, optional: the frame's inside fractions, the target of its
+    motion searches (more precise than the bool hull, which the voxel tests keep using).
 
     Splits segments whose cluster split, estimates every segment's motion ref -> frame
     (started from its motion at the previously folded neighbour frame), refines it
@@ -192,6 +216,8 @@ def fold_frame(state: SegmentationState, frame: int, hull: torch.Tensor, cluster
     regions into new segments without points.
     """
     state.hulls[frame] = hull
+    if occupancy is not None:
+        state.occupancy[frame] = occupancy
     state.targets[frame] = tolerance_table(hull, config.tolerance_voxels)
     _follow_splits(state, clusters, config, motion_config)
     state.folded.append(frame)
@@ -225,9 +251,9 @@ def finish(state: SegmentationState, frames: int, config: SegmentationConfig) ->
     if S:
         idx = state.hull_index
         membership[:, idx[:, 0], idx[:, 1], idx[:, 2]] = state.masks
-    resolved, confidence = _resolve(state, vox_label, ids, config)
+    resolved, confidence = _resolve(state, config)
     resolved_grid = torch.full(grid.shape, OUTSIDE, dtype=torch.int16, device=dev)
-    _scatter(resolved_grid, state.hull_index, resolved)
+    _scatter(resolved_grid, state.hull_index, ids[resolved] if S else torch.full_like(resolved, OUTSIDE))
     confidence_grid = torch.zeros(grid.shape, dtype=torch.float32, device=dev)
     _scatter(confidence_grid, state.hull_index, confidence.float())
     motions, scores = _all_frames(state, F)
@@ -276,7 +302,8 @@ def _add_segment(state: SegmentationState, points: tuple[int, ...], origin=None)
 
 
 def _follow_splits(state, clusters, config, motion_config) -> None:
-    """Make one segment per cluster: a split cluster's parts are new segments with a fresh history."""
+    """Make one segment per cluster: a changed cluster is a new segment with a fresh history, its
+    searches also started from the motions of the segment that held most of its points."""
     by_points = {seg.points: seg for seg in state.segments if seg.points}
     wanted = set(clusters)
     if wanted == set(by_points):
@@ -293,6 +320,9 @@ def _follow_splits(state, clusters, config, motion_config) -> None:
         if points in by_points and by_points[points] in keep:
             continue
         seg = _add_segment(state, points)
+        before = max(by_points.values(), key=lambda old: len(set(old.points) & set(points)), default=None)
+        if before is not None and set(before.points) & set(points):
+            seg.guesses = {f: m for f, m in before.motions.items() if f != state.reference_frame}
         for frame in state.folded[1:]:  # a fresh history over the frames folded so far
             _estimate(state, seg, frame, config, motion_config)
     _update_masks(state, config)
@@ -301,7 +331,8 @@ def _follow_splits(state, clusters, config, motion_config) -> None:
 def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:
     """Motion of ``seg`` ref -> frame, started from its motion at the previously folded neighbour."""
     ref = state.reference_frame
-    target = state.hulls[frame]
+    target = state.occupancy.get(frame, state.hulls[frame])
+    ref_hull = state.occupancy.get(ref, state.ref_hull)
     neighbour = frame - 1 if frame > ref else frame + 1
     init = seg.motions.get(neighbour, seg.motions[ref])
     region = _region(state, seg, config, motion_config)
@@ -309,17 +340,17 @@ def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:
     tr = state.tracks
     ref_pts = tr.points[ref, pts] if pts else tr.points.new_zeros(0, 3)
     cur_pts = tr.points[frame, pts] if pts else tr.points.new_zeros(0, 3)
-    inits = [init]
+    inits = [init] + ([seg.guesses[frame]] if frame in seg.guesses else [])
     if not pts:
         inits += _neighbour_motions(state, seg, frame)
     motion, score = estimate_motion(ref_pts, cur_pts, region, target, state.grid,
-                                    init=RigidMotion.stack(inits), config=motion_config, ref_hull=state.ref_hull)
+                                    init=RigidMotion.stack(inits), config=motion_config, ref_hull=ref_hull)
     present = int((~(torch.isnan(ref_pts).any(-1) | torch.isnan(cur_pts).any(-1))).sum()) if pts else 0
     if config.refine_motions == "always" or (config.refine_motions == "auto" and present < 3):
         own = _own_region(state, seg)
         if own is not None and own.shape[0] >= config.min_region_voxels:
             motion, score = refine_motion(own, target, state.grid, motion, config=motion_config,
-                                          ref_hull=state.ref_hull, ref_points=ref_pts, cur_points=cur_pts)
+                                          ref_hull=ref_hull, ref_points=ref_pts, cur_points=cur_pts)
     seg.motions[frame] = motion
     seg.scores[frame] = float(score)
     state.consistency.pop((seg.id, frame), None)
@@ -475,6 +506,15 @@ def _prune_pointless(state, config) -> None:
     _update_masks(state, config)
 
 
+def _unplaced_point_voxels(state, config) -> torch.Tensor:
+    """(V,) bool: the hull voxels near the reference position of a point in no segment's cluster."""
+    points = state.tracks.points[state.reference_frame]  # (N, 3)
+    placed = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+    placed[[i for seg in state.segments for i in seg.points]] = True
+    pts = points[~placed]
+    return region_near_points(state.hull_points, pts, config.seed_radius_voxels * state.grid.voxel_size)
+
+
 def _new_segment_minimum(state, config) -> float:
     """Voxels an unclaimed region needs to become a segment."""
     return max(config.new_segment_volume / state.grid.voxel_size**3,
@@ -491,6 +531,8 @@ def _discover_segments(state, config, motion_config) -> None:
     labels, n = _components(state, unclaimed, config.connectivity)
     sizes = torch.bincount(labels, minlength=n + 1)
     sizes[0] = 0
+    # a region that holds a point the clustering has not placed yet waits for that point's cluster
+    sizes[labels[_unplaced_point_voxels(state, config)]] = 0
     minimum = _new_segment_minimum(state, config)
     big = [int(i) for i in (sizes >= minimum).nonzero().squeeze(1)]
     big.sort(key=lambda i: -int(sizes[i]))
@@ -505,60 +547,174 @@ def _discover_segments(state, config, motion_config) -> None:
 
 # resolution --------------------------------------------------------------------------
 
-def _resolve(state, vox_label, ids, config) -> tuple[torch.Tensor, torch.Tensor]:
-    """Every hull voxel's most consistent segment and the margin it wins by.
+def _resolve(state, config) -> tuple[torch.Tensor, torch.Tensor]:
+    """(V,) the segment index of every reference hull voxel, and (V,) the confidence of it.
 
-    Consistency = the fraction of the segment's accepted folded frames in which the voxel,
-    moved by the segment's motion, lands in the hull, plus 1 where the segment's mask
-    claims it (the masks add connectivity to the seeds). Ties, as near a joint where
-    two segments explain a voxel in every frame, go to the segment whose exclusive voxels
-    are nearest. Confidence: the consistency margin over the runner-up, or for a tie the
-    relative distance margin ``(d2 - d1) / (d2 + d1)``.
+    Rigid motions preserve volume: under the right assignment the segments, moved by their
+    motions, rebuild every folded frame's hull once over. Each voxel gets a soft assignment
+    q (S, V) over the segments allowed to take it (``_allowed``), minimising the convex
+
+        E(q) = 1/(2T) sum_k |D_k(q) - H_k|^2  +  smoothness/2 sum_(u~v) |q_u - q_v|^2
+
+    where D_k is the trilinear splat of every voxel, weighted by q, moved by its segments'
+    motions to frame k, H_k the frame-k hull, and u~v face neighbours in the hull. A voxel
+    given to the wrong segment lands where another segment already is and leaves a hole
+    where it belongs, in every frame where the motions differ; near a joint, where both
+    motions put it in the same place, the data term is flat and the smoothness term
+    extends the decided regions. Minimised by exponentiated gradient from the uniform
+    assignment; confidence is the margin of the top q over the runner-up.
     """
-    S, V = len(state.segments), vox_label.shape[0]
-    dev = vox_label.device
-    if S == 0:
-        return torch.full((V,), OUTSIDE, dtype=torch.int16, device=dev), torch.zeros(V, device=dev)
-    frames = state.folded[1:]
-    score = state.masks.float()
-    if frames:
-        rows = _consistent_rows(state, config).float()  # (S, T, V)
-        accepted = torch.tensor([[f not in seg.skipped for f in frames] for seg in state.segments],
-                                device=dev, dtype=rows.dtype)  # (S, T)
-        score = score + (rows * accepted[..., None]).sum(1) / accepted.sum(1, keepdim=True).clamp_min(1)
-    tied = score >= score.max(0).values - 1e-6  # (S, V)
-    distance = torch.where(tied, _distance_to_own(state), torch.full_like(score, math.inf))
-    resolved = ids[distance.argmin(0)]
-    if S == 1:
-        return resolved, torch.ones(V, device=dev)
-    top = torch.topk(score, k=2, dim=0).values
-    margin = (top[0] - top[1]).clamp(0, 1)
-    d = torch.sort(distance, dim=0).values
-    near = torch.where(torch.isfinite(d[1]), (d[1] - d[0]) / (d[1] + d[0]).clamp_min(1e-9), torch.ones_like(d[0]))
-    return resolved, torch.where(margin > 0, margin, near).clamp(0, 1)
-
-
-def _distance_to_own(state) -> torch.Tensor:
-    """(S, V) distance (m) of every hull voxel to the voxels each segment claims alone (inf if none)."""
     S, V = len(state.segments), state.hull_points.shape[0]
-    own = state.masks & (state.claims == 1)
-    out = torch.full((S, V), math.inf, device=state.ref_hull.device, dtype=state.hull_points.dtype)
-    out[own] = 0.0
-    # the nearest own voxel of an outside voxel is on the own region's surface: only those are sources
-    vol = torch.zeros(S, *state.grid.shape, device=own.device)
+    dev = state.ref_hull.device
+    if S <= 1:
+        return torch.zeros(V, dtype=torch.long, device=dev), torch.full((V,), float(S), device=dev)
+    allowed = _allowed(state, config)
+    frames = _resolution_frames(state)
+    pairs = allowed.nonzero()  # (P, 2): segment, voxel
+    seg_of, vox_of = pairs[:, 0], pairs[:, 1]
+    log_q = -torch.log(allowed.sum(0).to(state.hull_points.dtype))[vox_of]
+    coverage = None
+    if frames:
+        hulls = torch.stack([state.hulls[f] for f in frames])
+        motions = RigidMotion.stack([RigidMotion.stack([seg.motions[f] for f in frames]) for seg in state.segments])
+        coverage = CoverageFit(state.hull_points, motions, hulls, state.grid, seg_of, vox_of, config.chunk_bytes)
+    neighbours = _face_neighbours(state)
+    for _ in range(config.resolution_iterations):
+        q = log_q.exp()
+        grad = coverage.gradient(q) if coverage is not None else torch.zeros_like(q)
+        if config.resolution_smoothness:
+            dense = torch.zeros(S, V, dtype=q.dtype, device=dev).index_put_((seg_of, vox_of), q)
+            grad += config.resolution_smoothness * _laplacian(dense, neighbours)[seg_of, vox_of]
+        log_q = log_q - config.resolution_step * grad
+        log_q = log_q - _log_sum_per_voxel(log_q, vox_of, V)
+    q = torch.zeros(S, V, dtype=log_q.dtype, device=dev).index_put_((seg_of, vox_of), log_q.exp())
+    top = torch.topk(q, k=2, dim=0)
+    return top.indices[0], (top.values[0] - top.values[1]).clamp(0, 1)
+
+
+def _allowed(state, config) -> torch.Tensor:
+    """(S, V) bool: the segments a voxel may be resolved to: those whose mask claims it, or,
+    for a voxel no mask claims, the segments it lands in the hull with in most folded frames."""
+    allowed = state.masks.clone()
+    free = state.claims == 0
+    if bool(free.any()):
+        if len(state.folded) > 1:
+            rows = _consistent_rows(state, config)[:, :, free].float().mean(1)  # (S, V free)
+            allowed[:, free] = rows >= rows.max(0).values - 1e-6
+        else:
+            allowed[:, free] = True
+    return allowed
+
+
+def _resolution_frames(state) -> list[int]:
+    """The folded frames the resolution fits: those where no segment's motion was rejected (all if none)."""
+    frames = state.folded[1:]
+    good = [f for f in frames if not any(f in seg.skipped for seg in state.segments)]
+    return good or frames
+
+
+class CoverageFit:
+    """The coverage term of the resolution: ``1/(2T) sum_k |D_k - H_k|^2`` and its gradient in q.
+
+    points (V, 3) reference voxel centres; motions (S, T) frame_k_from_ref; hulls (T, X, Y,
+    Z) bool on ``grid``; the P assignment pairs give voxel[p] to segment[p]. D_k is the
+    trilinear splat (the adjoint of trilinear sampling, voxel centres on the integer
+    indices) of every pair's moved point weighted by q (P,); mass splatted beyond the grid
+    counts as over-covering, with a residual of 1. The splat corners are computed once and
+    kept when they fit ``chunk_bytes``, else recomputed chunk by chunk at each call.
+    """
+
+    PAIR_BYTES = 512  # corner indices, weights and their intermediates per pair
+
+    def __init__(self, points: torch.Tensor, motions: RigidMotion, hulls: torch.Tensor, grid: VoxelGrid,
+                 segment: torch.Tensor, voxel: torch.Tensor, chunk_bytes: int = 256 * 2**20):
+        self.points, self.motions, self.grid = points, motions, grid
+        self.segment, self.voxel = segment, voxel
+        self.cells = hulls[0].numel()
+        self.chunks = torch.arange(segment.shape[0], device=segment.device).split(
+            max(1, chunk_bytes // self.PAIR_BYTES))
+        T = hulls.shape[0]
+        # the hull of each frame, with one cell more for everything beyond the grid
+        self.targets = torch.cat([hulls.reshape(T, -1), hulls.new_zeros(T, 1)], 1).to(points.dtype)
+        self.frames = T
+        kept = segment.shape[0] * T * 8 * 2 * (8 + points.element_size()) <= chunk_bytes
+        self._kept = [self._compact(t) for t in range(T)] if kept else None
+
+    def _corners(self, t: int, chunk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        R = self.motions.R[:, t].to(self.points.dtype)
+        off = self.motions.t[:, t].to(self.points.dtype)
+        return _splat_corners(self.points, R, off, self.grid, self.segment[chunk], self.voxel[chunk], self.cells)
+
+    def _compact(self, t: int):
+        """Frame t over only the cells the pairs reach: (target (U,), beyond (U,) bool, [(index, w)] per chunk)."""
+        corners = [self._corners(t, c) for c in self.chunks]
+        cells, inverse = torch.unique(torch.cat([lin.reshape(-1) for lin, _ in corners]), return_inverse=True)
+        sizes = [lin.numel() for lin, _ in corners]
+        local = [(i.reshape(-1, 8), w) for i, (_, w) in zip(inverse.split(sizes), corners)]
+        return self.targets[t, cells], cells == self.cells, local
+
+    def _whole(self, t: int):
+        """Frame t over the whole grid, its corners recomputed chunk by chunk as they are read."""
+        beyond = torch.zeros(self.cells + 1, dtype=torch.bool, device=self.targets.device)
+        beyond[-1] = True
+        return self.targets[t], beyond, (self._corners(t, c) for c in self.chunks)
+
+    def gradient(self, q: torch.Tensor) -> torch.Tensor:
+        """(P,) the gradient of the coverage term at the assignment weights q (P,)."""
+        grad = torch.zeros_like(q)
+        for t in range(self.frames):  # a loop over frames; pairs are batched in chunks
+            target, beyond, corners = self._kept[t] if self._kept is not None else self._whole(t)
+            cover = torch.zeros_like(target)
+            for (lin, w), c in zip(corners, self.chunks):
+                cover.index_add_(0, lin.reshape(-1), (w * q[c, None]).reshape(-1))
+            residual = torch.where(beyond, 1.0, cover - target)
+            corners = corners if self._kept is not None else self._whole(t)[2]
+            for (lin, w), c in zip(corners, self.chunks):
+                grad[c] += (residual[lin] * w).sum(1)
+        return grad / self.frames
+
+
+def _splat_corners(points, R, t, grid: VoxelGrid, segment, voxel, beyond: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(P, 8) flat grid indices (``beyond`` where off the grid) and trilinear weights of moved points."""
+    x = (R[segment] @ points[voxel][..., None])[..., 0] + t[segment]
+    q = grid.world_to_index(x)
+    base = torch.floor(q)
+    frac = q - base
+    bits = torch.tensor([[(c >> 2) & 1, (c >> 1) & 1, c & 1] for c in range(8)], device=q.device)
+    idx = base.long()[:, None, :] + bits  # (P, 8, 3)
+    w = torch.where(bits.bool(), frac[:, None, :], 1 - frac[:, None, :]).prod(-1)
+    size = torch.tensor(grid.shape, device=q.device)
+    inside = ((idx >= 0) & (idx < size)).all(-1)
+    lin = (idx[..., 0] * size[1] + idx[..., 1]) * size[2] + idx[..., 2]
+    return torch.where(inside, lin, beyond), w
+
+
+def _face_neighbours(state) -> torch.Tensor:
+    """(V, 6) index of each hull voxel's face neighbour in the hull, -1 where there is none."""
     idx = state.hull_index
-    vol[:, idx[:, 0], idx[:, 1], idx[:, 2]] = own.float()
-    interior = -torch.nn.functional.max_pool3d(-vol[:, None], 3, 1, 1)[:, 0] > 0
-    surface = own & ~interior[:, idx[:, 0], idx[:, 1], idx[:, 2]]
-    for s in range(S):  # a loop over segments; points are batched in chunks
-        src = state.hull_points[surface[s]]
-        need = ~own[s]
-        if src.shape[0] == 0 or not bool(need.any()):
-            continue
-        step = max(1, (64 * 2**20) // (4 * src.shape[0]))
-        d = torch.cat([torch.cdist(chunk, src).min(1).values for chunk in state.hull_points[need].split(step)])
-        out[s, need] = d
-    return out
+    lookup = torch.full(state.grid.shape, -1, dtype=torch.long, device=idx.device)
+    lookup[idx[:, 0], idx[:, 1], idx[:, 2]] = torch.arange(idx.shape[0], device=idx.device)
+    size = torch.tensor(state.grid.shape, device=idx.device)
+    steps = torch.tensor([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], device=idx.device)
+    j = idx[:, None, :] + steps  # (V, 6, 3)
+    inside = ((j >= 0) & (j < size)).all(-1)
+    j = torch.where(inside[..., None], j, 0)
+    return torch.where(inside, lookup[j[..., 0], j[..., 1], j[..., 2]], -1)
+
+
+def _laplacian(q: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+    """(S, V): sum over each voxel's hull neighbours u of q_v - q_u (the gradient of the smoothness term)."""
+    has = neighbours >= 0
+    around = torch.where(has, q[:, neighbours.clamp_min(0)], 0.0).sum(-1)  # (S, V)
+    return has.sum(1) * q - around
+
+
+def _log_sum_per_voxel(log_q: torch.Tensor, voxel: torch.Tensor, V: int) -> torch.Tensor:
+    """(P,) log of the sum of exp(log_q) over each pair's voxel."""
+    top = torch.full((V,), -math.inf, dtype=log_q.dtype, device=log_q.device)
+    top = top.scatter_reduce(0, voxel, log_q, "amax")
+    total = torch.zeros(V, dtype=log_q.dtype, device=log_q.device).index_add_(0, voxel, (log_q - top[voxel]).exp())
+    return (top + total.log())[voxel]
 
 
 # voxel tests -------------------------------------------------------------------------

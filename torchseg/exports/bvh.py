@@ -105,10 +105,14 @@ def write_bvh(path: str | Path, kin: Kinematics, motions: RigidMotion, **options
 def _euler_zxy(R: np.ndarray) -> np.ndarray:
     """Rotations (*, 3, 3) to angles (*, 3) (z, x, y) in radians with R = Rz(z) Rx(x) Ry(y).
 
-    At the gimbal lock (x = +-90 degrees) y is set to 0 and z takes the whole turn.
+    At the gimbal lock (x = +-90 degrees) y is set to 0 and z takes the whole turn. x comes
+    from atan2 rather than arcsin: near the lock arcsin turns rounding noise of order e in
+    R[2, 1] into a cos(x) of order sqrt(e), which no longer matches the other entries, and
+    z and y then come out wrong by up to a half turn.
     """
-    x = np.arcsin(np.clip(R[..., 2, 1], -1.0, 1.0))
-    locked = np.abs(R[..., 2, 1]) > 1 - 1e-12
+    cos_x = np.hypot(R[..., 2, 0], R[..., 2, 2])
+    x = np.arctan2(R[..., 2, 1], cos_x)
+    locked = cos_x < 1e-7
     z = np.where(locked, np.arctan2(R[..., 1, 0], R[..., 0, 0]), np.arctan2(-R[..., 0, 1], R[..., 1, 1]))
     y = np.where(locked, 0.0, np.arctan2(-R[..., 2, 0], R[..., 2, 2]))
     return np.stack([z, x, y], -1)

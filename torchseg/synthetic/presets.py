@@ -3,7 +3,7 @@
 - ``arm``: the original experiment: upper arm and forearm, 8 cameras on a circle,
   11 frames, the elbow bending gradually, 1 cm voxels.
 - ``arm_hand``: the arm with a hand at a wrist hinge; one observation point on the hand.
-- ``humanoid``: eleven segments waving and stepping, 12 cameras on two rings,
+- ``humanoid``: eleven segments raising the arms and stepping up, 12 cameras on two rings,
   occlusion on, 0.5 px noise.
 - ``chain``: a four-link robot-like chain (15 frames) whose joints barely move in the first
   frames and more later.
@@ -159,22 +159,30 @@ def humanoid(F: int = 11) -> Preset:
                             offset=np.array([0, 0, -0.40]), joint="hinge", axis=np.array(lateral), points=4))
     s = _ramp(F)
     zero = np.zeros(F)
-    # every joint turns by 30 degrees or more over the sequence, so that noisy points still
-    # tell the segments apart (pair distances must change by well over the noise)
+    # every joint turns by 30 degrees or more against its parent and ends the sequence away from
+    # where it started, and no two neighbours turn alike, so that noisy points still tell the
+    # segments apart (pair distances must change by well over the noise, between the first and
+    # last frames too). Angles about x: positive swings a hanging limb forward.
+    ahead = np.sin(0.75 * np.pi * s)  # 1 at two thirds of the sequence, 0.71 at the end
+    ease = (1 - np.cos(np.pi * s)) / 2  # 0 to 1, slow at both ends
     poses = {
         "pelvis": _root(F, np.stack([zero, 0.06 * s, 0.96 + zero], -1), np.stack([zero, zero, np.deg2rad(30) * s], -1)),
-        "torso": _ball(np.stack([np.deg2rad(35) * s, zero, -np.deg2rad(30) * np.sin(np.pi * s)], -1)),
-        "head": _ball(np.stack([-np.deg2rad(40) * s, zero, np.deg2rad(30) * np.sin(np.pi * s)], -1)),
-        # right arm raised sideways and waving at the elbow
+        # the torso leans back a little and turns to the left; the head nods and turns further
+        "torso": _ball(np.stack([np.deg2rad(20) * s, zero, -np.deg2rad(35) * ahead], -1)),
+        "head": _ball(np.stack([-np.deg2rad(40) * s, zero, np.deg2rad(45) * ahead], -1)),
+        # right arm raised sideways, the hand brought up towards the head
         "right_upper_arm": _ball(np.stack([zero, -np.deg2rad(80) * s, zero], -1)),
-        "right_forearm": _hinge(lateral, np.deg2rad(20) + np.deg2rad(15) * (1 - np.cos(2 * np.pi * s))),
-        "left_upper_arm": _ball(np.stack([np.deg2rad(30) * np.sin(np.pi * s), zero, zero], -1)),
-        "left_forearm": _hinge(lateral, np.deg2rad(40) * s),
-        # a step with the left leg, the right leg pushing off behind
-        "left_thigh": _ball(np.stack([np.deg2rad(45) * np.sin(np.pi * s), zero, zero], -1)),
-        "left_shin": _hinge(lateral, -np.deg2rad(60) * np.sin(np.pi * s)),
-        "right_thigh": _ball(np.stack([-np.deg2rad(40) * np.sin(np.pi * s), zero, zero], -1)),
-        "right_shin": _hinge(lateral, -np.deg2rad(50) * s),
+        "right_forearm": _hinge(lateral, np.deg2rad(20) + np.deg2rad(75) * ease),
+        # left arm reaching forward, the elbow bending late (the shoulder and elbow turn about
+        # one axis: together they must stay under 20 degrees a frame)
+        "left_upper_arm": _ball(np.stack([np.deg2rad(55) * ahead, zero, zero], -1)),
+        "left_forearm": _hinge(lateral, np.deg2rad(65) * s**2),
+        # stepping up: the right knee is raised in front and bent; the left leg steps out to
+        # the side, its knee bending
+        "left_thigh": _ball(np.stack([zero, np.deg2rad(40) * ahead, zero], -1)),
+        "left_shin": _hinge(lateral, -np.deg2rad(80) * ease),
+        "right_thigh": _ball(np.stack([np.deg2rad(70) * s**2, zero, zero], -1)),
+        "right_shin": _hinge(lateral, -np.deg2rad(90) * s),
     }
     return Preset(
         name="humanoid",

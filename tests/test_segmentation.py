@@ -1,0 +1,133 @@
+"""The resolution of the segmentation: segments that rebuild every frame's hull (``segmentation._resolve``)."""
+
+import pytest
+import torch
+
+from torchseg import segmentation
+from torchseg.grid import VoxelGrid
+from torchseg.motion import RigidMotion, axis_angle_to_matrix
+from torchseg.segmentation import CoverageFit, SegmentationConfig
+from torchseg.triangulation import tracks_from_points3d
+
+
+def _reference_energy(points, motions, hulls, grid, segment, voxel, q):
+    """1/(2T) sum_k |D_k - H_k|^2 with D_k splatted point by point and corner by corner."""
+    T = hulls.shape[0]
+    total = q.new_zeros(())
+    for t in range(T):
+        cover = [q.new_zeros(()) for _ in range(hulls[t].numel())]
+        outside = q.new_zeros(())
+        for p in range(q.shape[0]):
+            s, v = int(segment[p]), int(voxel[p])
+            x = motions.R[s, t] @ points[v] + motions.t[s, t]
+            idx = (x - grid.origin_tensor(x.device, x.dtype)) / grid.voxel_size
+            base = torch.floor(idx)
+            for corner in range(8):
+                bits = torch.tensor([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1], dtype=x.dtype)
+                ijk = (base + bits).long()
+                w = torch.where(bits.bool(), idx - base, 1 - idx + base).prod()
+                if all(0 <= int(ijk[a]) < grid.shape[a] for a in range(3)):
+                    cover[(int(ijk[0]) * grid.shape[1] + int(ijk[1])) * grid.shape[2] + int(ijk[2])] += w * q[p]
+                else:
+                    outside = outside + w * q[p]
+        h = hulls[t].reshape(-1).to(q.dtype)
+        total = total + sum((c - h[i]) ** 2 for i, c in enumerate(cover)) + 2 * outside
+    return total / (2 * T)
+
+
+def _random_problem(seed=0, V=12, S=3, T=2):
+    g = torch.Generator().manual_seed(seed)
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (5, 4, 6))
+    points = grid.index_to_world(torch.rand(V, 3, generator=g, dtype=torch.float64) * torch.tensor([4.0, 3.0, 5.0]))
+    R = axis_angle_to_matrix(torch.randn(S, T, 3, generator=g, dtype=torch.float64) * 0.3)
+    t = torch.randn(S, T, 3, generator=g, dtype=torch.float64) * 0.05
+    hulls = torch.rand(T, *grid.shape, generator=g) > 0.5
+    allowed = torch.rand(S, V, generator=g) > 0.4
+    allowed[0] = True
+    segment, voxel = allowed.nonzero().unbind(1)
+    q = torch.rand(segment.shape[0], generator=g, dtype=torch.float64)
+    return points, RigidMotion(R, t), hulls, grid, segment, voxel, q
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_coverage_gradient_is_the_gradient_of_the_energy(seed):
+    points, motions, hulls, grid, segment, voxel, q = _random_problem(seed)
+    q_ref = q.clone().requires_grad_(True)
+    # the 2 * outside term above: mass beyond the grid has a residual of 1 (energy linear in it)
+    _reference_energy(points, motions, hulls, grid, segment, voxel, q_ref).backward()
+    fit = CoverageFit(points, motions, hulls, grid, segment, voxel)
+    assert torch.allclose(fit.gradient(q), q_ref.grad, atol=1e-10)
+    # corners recomputed chunk by chunk (a tiny memory budget) give the same gradient
+    small = CoverageFit(points, motions, hulls, grid, segment, voxel, chunk_bytes=2048)
+    assert small._kept is None and len(small.chunks) > 1
+    assert torch.allclose(small.gradient(q), q_ref.grad, atol=1e-10)
+
+
+def _sliding_bars(frames=4):
+    """Two 8 x 4 x 4 voxel bars end to end along x: A stays, B slides away along x by 2 voxels a frame."""
+    voxel = 0.02
+    grid = VoxelGrid((0.0, 0.0, 0.0), voxel, (16 + 2 * frames + 4, 8, 8))
+    ref_hull = torch.zeros(grid.shape, dtype=torch.bool)
+    ref_hull[2:18, 2:6, 2:6] = True
+    centres = grid.centres()
+    hulls = torch.zeros(frames, *grid.shape, dtype=torch.bool)
+    motions = []
+    for f in range(frames):
+        hulls[f, 2:10, 2:6, 2:6] = True
+        hulls[f, 10 + 2 * f : 18 + 2 * f, 2:6, 2:6] = True
+        motions.append(torch.tensor([2 * f * voxel, 0.0, 0.0]))
+    truth = torch.zeros(grid.shape, dtype=torch.long)
+    truth[2:10][ref_hull[2:10]] = 1
+    truth[10:18][ref_hull[10:18]] = 2
+    # three points inside each bar, moving with it
+    a = torch.tensor([[0.08, 0.07, 0.07], [0.12, 0.09, 0.07], [0.10, 0.07, 0.09]])
+    pts = torch.stack([torch.cat([a, a + torch.tensor([0.16, 0, 0]) + m]) for m in motions])
+    return grid, ref_hull, hulls, torch.stack(motions), truth, pts, centres
+
+
+def _bars_state():
+    """The state after folding the sliding bars with their true motions (masks set by the tests)."""
+    grid, ref_hull, hulls, shifts, truth, pts, _ = _sliding_bars()
+    state = segmentation.start(ref_hull, grid, tracks_from_points3d(pts.double()), 0, ((0, 1, 2), (3, 4, 5)))
+    eye = torch.eye(3, dtype=torch.float64)
+    for f in range(1, hulls.shape[0]):
+        state.hulls[f] = hulls[f]
+        state.folded.append(f)
+        for seg, shift in zip(state.segments, (torch.zeros(3), shifts[f])):
+            seg.motions[f] = RigidMotion(eye, shift.double())
+            seg.scores[f] = 1.0
+    return state, ref_hull, hulls, truth
+
+
+def test_resolution_rebuilds_the_hull_where_every_voxel_is_claimed_twice():
+    """Masks that could not separate the bars (both claim every voxel): the resolution still can,
+    since a voxel given to the wrong bar lands where the other bar is, or in the gap between them."""
+    state, ref_hull, hulls, truth = _bars_state()
+    state.masks[:] = True
+    seg = segmentation.finish(state, hulls.shape[0], SegmentationConfig())
+    assert seg.ambiguous_voxels == int(ref_hull.sum())  # the paper's labels: all ambiguous
+    assert torch.equal(seg.resolved[ref_hull].long(), truth[ref_hull])
+    assert float(seg.confidence[ref_hull].min()) > 0.5
+    assert torch.equal(seg.resolved == -1, ~ref_hull)
+
+
+def test_resolution_keeps_to_the_segments_that_claim_a_voxel():
+    state, ref_hull, hulls, truth = _bars_state()
+    # bar B's mask is all of the hull, bar A's only its first half: the rest of A can only be B,
+    # whatever the coverage says
+    idx = state.hull_index
+    state.masks[0] = idx[:, 0] < 6
+    state.masks[1] = True
+    seg = segmentation.finish(state, hulls.shape[0], SegmentationConfig())
+    resolved = seg.resolved[idx[:, 0], idx[:, 1], idx[:, 2]]
+    assert torch.equal(resolved[idx[:, 0] >= 6], torch.full_like(resolved[idx[:, 0] >= 6], 2))
+    conf = seg.confidence[ref_hull]
+    assert float(conf.min()) >= 0 and float(conf.max()) <= 1
+
+
+def test_resolution_config_is_validated():
+    from torchseg.errors import ConfigError
+
+    for bad in ({"resolution_iterations": -1}, {"resolution_step": float("nan")}, {"resolution_smoothness": -0.1}):
+        with pytest.raises(ConfigError, match="segmentation.resolution"):
+            SegmentationConfig(**bad)

@@ -281,6 +281,9 @@ def test_fractions_approach_the_true_occupancy_of_a_ball():
     assert float(error) < 0.1 and float(error) < 0.4 * float(aliased)
     volume = float(fractions.sum()) * grid.voxel_size**3
     assert volume == pytest.approx(4 / 3 * math.pi * radius**3, rel=0.06)  # measured +4.2%: the hull bulges
+    # subdividing only near the binary hull's surface gives the same on a body thicker than two voxels
+    near = occupancy_fractions(cams, sil, grid, supersample=4, hulls=carve(cams, sil, grid))
+    assert torch.equal(near, fractions)
 
 
 def test_fractions_shapes_and_bad_inputs(reference_scene):
@@ -293,6 +296,8 @@ def test_fractions_shapes_and_bad_inputs(reference_scene):
     assert occupancy_fractions(cams, sil, one).shape == (2, 1, 1, 1)
     with pytest.raises(ConfigError, match="supersample: expected an integer >= 1, got 0"):
         occupancy_fractions(cams, sil, grid, supersample=0)
+    with pytest.raises(ShapeError, match="hulls"):
+        occupancy_fractions(cams, sil, grid, hulls=torch.zeros(grid.shape, dtype=torch.bool))
     with pytest.raises(ShapeError, match="VoxelGrid"):
         occupancy_fractions(cams, sil, (grid.origin, 0.05, grid.shape))
     with pytest.raises(ShapeError, match="torch.bool, got torch.uint8"):

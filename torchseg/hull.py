@@ -128,7 +128,8 @@ def carve(cameras: Cameras, silhouettes: torch.Tensor, grid: VoxelGrid,
 
 
 def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: VoxelGrid,
-                        config: HullConfig = HullConfig(), supersample: int | None = None) -> torch.Tensor:
+                        config: HullConfig = HullConfig(), supersample: int | None = None,
+                        hulls: torch.Tensor | None = None) -> torch.Tensor:
     """Anti-aliased visual hull: the fraction of each voxel inside it, in [0, 1].
 
     Silhouettes (C, H, W) or (F, C, H, W) bool -> fractions (X, Y, Z) or (F, X, Y, Z)
@@ -139,6 +140,11 @@ def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: Voxel
     ``carve``'s cell test, so only those it cannot settle (the surface band) are carved sub-voxel
     by sub-voxel, and the subdivided grid is never held in memory. ``supersample=1`` gives
     ``carve`` as 0.0 / 1.0.
+
+    hulls (X, Y, Z) or (F, X, Y, Z) bool, optional: the binary hulls of the same silhouettes
+    (``carve``). Then only the voxels within one voxel of their surface are subdivided, the
+    others keep their binary value, which skips the per-voxel cell test (most of the cost
+    on a large grid) at the price of missing a part thinner than two voxels.
     """
     s = config.supersample if supersample is None else supersample
     if not isinstance(s, int) or isinstance(s, bool) or s < 1:
@@ -151,14 +157,26 @@ def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: Voxel
     F = sil.shape[0]
     out = torch.zeros(F, grid.numel, dtype=torch.float32, device=dev)
     offsets = _unravel(torch.arange(s**3, device=dev), (s, s, s))  # (s^3, 3) sub-voxels of a voxel
-    for frames in _frame_batches(sil, config):
+    if hulls is not None:
+        check_shape("hulls", hulls, tuple(sil.shape[:1] if not single else ()) + tuple(grid.shape))
+        hulls = hulls.reshape(F, *grid.shape).to(dev)
+    # near given hulls, one frame at a time: each frame's own surface band is subdivided
+    batches = [slice(f, f + 1) for f in range(F)] if hulls is not None else _frame_batches(sil, config)
+    for frames in batches:
         Fb = frames.stop - frames.start
-        sat = _summed_area(sil[frames])
-        undecided = torch.zeros(grid.numel, dtype=torch.bool, device=dev)
-        for cells_x in _slabs(rig, fine, s, frames, config):
-            index, occupied, empty, _ = _classify_cells(rig, sat, fine, s, cells_x, config)
-            out[frames, index] = occupied.to(torch.float32)
-            undecided[index] = ~(occupied | empty).all(0)
+        if hulls is not None:
+            h = hulls[frames, None].float()
+            inner = -torch.nn.functional.max_pool3d(-h, 3, 1, 1) > 0
+            outer = torch.nn.functional.max_pool3d(h, 3, 1, 1) > 0
+            out[frames] = h.reshape(Fb, -1)
+            undecided = (outer & ~inner).any(0).reshape(-1)
+        else:
+            sat = _summed_area(sil[frames])
+            undecided = torch.zeros(grid.numel, dtype=torch.bool, device=dev)
+            for cells_x in _slabs(rig, fine, s, frames, config):
+                index, occupied, empty, _ = _classify_cells(rig, sat, fine, s, cells_x, config)
+                out[frames, index] = occupied.to(torch.float32)
+                undecided[index] = ~(occupied | empty).all(0)
         flat_sil = sil[frames].reshape(Fb, -1)
         todo = undecided.nonzero()[:, 0]  # (M,) flat voxel indices
         todo_ijk = _unravel(todo, grid.shape)
@@ -171,11 +189,13 @@ def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: Voxel
     return out[0] if single else out
 
 
-def visual_hull_fractions(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig()) -> torch.Tensor:
-    """``occupancy_fractions`` of every frame of ``scene`` on ``grid``: (F, X, Y, Z) float32 in [0, 1]."""
+def visual_hull_fractions(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(),
+                          hulls: torch.Tensor | None = None) -> torch.Tensor:
+    """``occupancy_fractions`` of every frame of ``scene`` on ``grid``: (F, X, Y, Z) float32 in [0, 1]
+    (hulls (F, X, Y, Z) bool, optional: the binary hulls, to subdivide only near their surface)."""
     if not isinstance(scene, Scene):
         raise ShapeError(f"scene: expected a torchseg.Scene, got {type(scene).__name__}")
-    return occupancy_fractions(scene.cameras, scene.silhouettes, grid, config)
+    return occupancy_fractions(scene.cameras, scene.silhouettes, grid, config, hulls=hulls)
 
 
 def visual_hulls(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig()) -> torch.Tensor:

@@ -64,7 +64,7 @@ def run(scene: Scene, config: Config | None = None, progress: Progress | None = 
         grid = hull.scene_grid(scene, config.hull)
         hulls = hull.visual_hulls(scene, grid, config.hull)  # (F, X, Y, Z)
         grid, hulls = hull.crop_to_occupied(grid, hulls)
-        fractions = hull.visual_hull_fractions(scene, grid, config.hull) if config.hull.fractions else None
+        fractions = hull.visual_hull_fractions(scene, grid, config.hull, hulls) if config.hull.fractions else None
     progress("hull", 1, 1)
 
     with _timed(timings, "triangulation"):

@@ -655,8 +655,7 @@ class CoverageFit:
 
     def _whole(self, t: int):
         """Frame t over the whole grid, its corners recomputed chunk by chunk as they are read."""
-        beyond = torch.zeros(self.cells + 1, dtype=torch.bool, device=self.targets.device)
-        beyond[-1] = True
+        beyond = torch.arange(self.cells + 1, device=self.targets.device) == self.cells
         return self.targets[t], beyond, (self._corners(t, c) for c in self.chunks)
 
     def gradient(self, q: torch.Tensor) -> torch.Tensor:
@@ -668,7 +667,8 @@ class CoverageFit:
             for (lin, w), c in zip(corners, self.chunks):
                 cover.index_add_(0, lin.reshape(-1), (w * q[c, None]).reshape(-1))
             residual = torch.where(beyond, 1.0, cover - target)
-            corners = corners if self._kept is not None else self._whole(t)[2]
+            if self._kept is None:  # the generator is spent: recompute the corners for the gather
+                corners = (self._corners(t, c) for c in self.chunks)
             for (lin, w), c in zip(corners, self.chunks):
                 grad[c] += (residual[lin] * w).sum(1)
         return grad / self.frames

@@ -300,12 +300,12 @@ def test_preset_one_point_search(preset, segment, region_kind, request):
 
 
 @pytest.mark.parametrize("segment,count,region_kind,max_deg", [
-    ("upper_arm", 2, "segment", 2.0), ("forearm", 2, "near", 3.5), ("forearm", 1, "segment", 3.5),
+    ("upper_arm", 2, "segment", 2.0), ("forearm", 2, "near", 4.0), ("forearm", 1, "segment", 3.5),
     ("upper_arm", 1, "near", 5.0),
 ])
 def test_preset_search_on_fractions(arm_hand_fractions, segment, count, region_kind, max_deg):
-    # measured on fractions (4^3 sub-samples) at 2 cm: 1.24, 2.54, 2.53, 3.87 degrees (bool hulls: 1.24, 3.07,
-    # 2.77, 5.35); the fine stages score the fractions as given
+    # measured on fractions (4^3 sub-samples) at 2 cm, the region tracked: 1.24, 3.25, 2.51, 3.17 degrees
+    # (bool hulls: 1.24, 3.14, 3.31, 4.49); the fine stages score the fractions as given
     rot, trans = _track(arm_hand_fractions, segment, count, region_kind)
     assert float(rot.max()) < max_deg and float(trans.max()) < 5.0
 
@@ -328,20 +328,48 @@ def test_preset_hand_without_points(arm_hand, arm_hand_fractions):
 
 @pytest.mark.slow
 def test_preset_searches_at_full_size():
-    # 1 cm voxels, fractions: 2 points and 1 point with the segment's own region meet 1 degree and 5 mm
-    # (measured 0.52 / 0.71 and 0.56 / 1.00 degrees); the hull near the points, and the hand, come close
+    # 1 cm voxels, fractions, the region tracked over the frames (``track_region``). Measured max / mean
+    # degrees: 2 points 0.52 / 0.28 and 0.71 / 0.34 with the segment, 0.98 / 0.45 and 1.20 / 0.48 near the
+    # points; 1 point 0.50 / 0.30 and 1.00 / 0.72 with the segment, 1.42 / 0.95 and 1.15 / 0.81 near it
+    # (untracked: 1.16, 1.54, 2.38, 1.21 near); the hand without points 3.0 / 1.7
     data = _carved("arm_hand", size="full", fractions=True)
-    for segment in ("upper_arm", "forearm"):
-        rot, trans = _track(data, segment, 2, "segment")
-        assert float(rot.max()) < 1.0 and float(trans.max()) < 5.0
-    rot, trans = _track(data, "upper_arm", 1, "segment")
-    assert float(rot.max()) < 1.0 and float(trans.max()) < 5.0
-    rot, trans = _track(data, "forearm", 1, "segment")
-    assert float(rot.max()) < 1.3 and float(trans.max()) < 5.0
-    rot, trans = _track(data, "forearm", 2, "near")  # measured 1.54
-    assert float(rot.max()) < 2.0 and float(trans.max()) < 5.0
-    rot, trans = _hand_without_points(data)  # measured 3.0 degrees at worst, 1.7 on average, 2.2 mm
+    bounds = {("upper_arm", 2, "segment"): 1.0, ("forearm", 2, "segment"): 1.0, ("upper_arm", 2, "near"): 1.0,
+              ("forearm", 2, "near"): 1.4, ("upper_arm", 1, "segment"): 1.0, ("forearm", 1, "segment"): 1.1,
+              ("upper_arm", 1, "near"): 1.6, ("forearm", 1, "near"): 1.3}
+    for (segment, count, region_kind), bound in bounds.items():
+        rot, trans = _track(data, segment, count, region_kind)
+        assert float(rot.max()) < bound and float(rot.mean()) < 1.0 and float(trans.max()) < 5.0, (segment, count)
+    rot, trans = _hand_without_points(data)
     assert float(rot.max()) < 4.0 and float(rot.mean()) < 2.5 and float(trans.max()) < 5.0
+
+
+def test_tracked_region_sheds_the_neighbour(monkeypatch):
+    """The hull near the forearm's point holds part of the upper arm and hand; tracking the region
+    drops most of those voxels and keeps the forearm's own, and every frame is refined against
+    that one final region."""
+    import torchseg.motion_search as ms
+
+    syn, grid, hulls = _carved("arm_hand", fractions=True)
+    truth = syn.truth
+    s = truth.segment_names.index("forearm")
+    centres = grid.centres()
+    occupied = hulls[0] >= 0.5
+    points = truth.points3d[:, (truth.point_segment == s).nonzero().squeeze(1)[:1]]
+    near = region_near_points(centres[occupied], points[0], MotionSearchConfig().region_radius)
+    region, own = centres[occupied][near], (truth.labels(grid)[occupied] == s + 1)[near]
+    refined = []
+    real = ms.refine_motion
+    monkeypatch.setattr(ms, "refine_motion", lambda region, *a, **k: refined.append(region) or real(region, *a, **k))
+    motions, _ = track_motions(points[0], points, region, hulls, grid, 0)
+    assert len(refined) == hulls.shape[0] - 1 and all(torch.equal(r, refined[0]) for r in refined)
+    final = refined[0]
+    kept = (torch.cdist(region, final).min(1).values < 1e-9)  # which region voxels are left
+    # measured at 2 cm: 77 of the 87 own voxels kept, none of the 9 others
+    assert int((kept & own).sum()) >= 0.8 * int(own.sum()) and int((~own).sum()) > 0
+    assert int((kept & ~own).sum()) <= 0.25 * int((~own).sum())
+    monkeypatch.undo()
+    off, _ = track_motions(points[0], points, region, hulls, grid, 0, config=MotionSearchConfig(track_region=False))
+    assert not torch.equal(off.R, motions.R)
 
 
 # bad inputs ----------------------------------------------------------------------------------

@@ -27,8 +27,9 @@ def test_arm_segments_and_motions(arm):
     assert acc["mean_iou"] >= 0.95
     assert acc["max_rotation_deg"] < 1.0 and acc["max_translation_mm"] < 5.0
     assert acc["cluster_ari"] == 1.0
-    # 2 cm voxels over a 5 cm thick arm: the joint region is a larger share than at 1 cm (README: 4.8%)
-    assert acc["ambiguous_fraction"] <= 0.08
+    # the paper's labels after the tie-break of contested voxels: measured 2.3 % here, 2.7 % at 1 cm
+    assert acc["ambiguous_fraction"] <= 0.03
+    assert acc["mean_iou_labels"] >= 0.95  # measured 0.970
 
 
 def test_arm_ambiguous_region_shrinks(arm):
@@ -82,10 +83,12 @@ def test_humanoid_at_the_measured_level():
     # Eleven segments at 2 cm voxels and 0.5 px noise. The paper's consistency test leaves half
     # of the hull claimed by several segments (thick pelvis, torso and thighs); the resolution
     # (segments that rebuild every frame's hull) reaches a mean IoU of 0.850 here, 0.86 at 1 cm
-    # (README). Every placed point is on its true segment.
+    # (README). The one point the rigidity test leaves undecided (near the left shoulder) is placed
+    # by the segments' motions: every point is on its true segment.
     syn, result, acc = _run("humanoid")
     assert len(result.segmentation.segment_ids) == 11
     assert acc["cluster_ari"] == 1.0
+    assert sorted(p for pts in result.segmentation.segment_points for p in pts) == list(range(len(syn.scene.point_ids)))
     assert acc["mean_iou"] >= 0.84, acc
     assert min(r["iou"] for r in acc["segments"]) >= 0.7, acc
     limbs = [r["iou"] for r in acc["segments"] if r["name"].endswith(("upper_arm", "forearm"))]

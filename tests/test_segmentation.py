@@ -1,4 +1,5 @@
-"""The resolution of the segmentation: segments that rebuild every frame's hull (``segmentation._resolve``)."""
+"""The segmentation past the paper's labels: the tie-break of contested voxels, the resolution
+(segments that rebuild every frame's hull, ``segmentation._resolve``) and the placement of points."""
 
 import pytest
 import torch
@@ -131,3 +132,78 @@ def test_resolution_config_is_validated():
     for bad in ({"resolution_iterations": -1}, {"resolution_step": float("nan")}, {"resolution_smoothness": -0.1}):
         with pytest.raises(ConfigError, match="segmentation.resolution"):
             SegmentationConfig(**bad)
+
+
+@pytest.mark.parametrize("fractions", [False, True])
+def test_tie_break_gives_contested_voxels_to_the_segments_that_keep_them_inside(fractions):
+    """Both masks claim every voxel. Bar B slides 2, 4, 6 voxels: B's motion keeps A's voxels x <= 3
+    inside in every frame (on A itself) and A's motion (none) keeps B's voxels x >= 16 inside (on
+    B's last position), the rest of each bar passes only its own segment's strict test. Those
+    far pieces are not connected to the other segment's seeds once the rest goes: each bar
+    ends with its own voxels."""
+    state, ref_hull, hulls, truth = _bars_state()
+    if fractions:  # bool hulls as fractions: 0 / 1, the strict test samples them trilinearly
+        state.occupancy = {f: hulls[f].double() for f in range(hulls.shape[0])}
+    state.masks[:] = True
+    S, T = len(state.segments), len(state.folded) - 1
+    core = segmentation._cores(state, SegmentationConfig())
+    accepted = torch.ones(S, T, dtype=torch.bool)
+    out = segmentation._tie_break(state, state.masks, core, accepted, SegmentationConfig())
+    x = state.hull_index[:, 0]
+    assert torch.equal(out[0], x <= 9) and torch.equal(out[1], x >= 10)
+    strict = segmentation._consistent_rows(state, SegmentationConfig(), strict=True).all(1)
+    assert torch.equal(strict[0], (x <= 9) | (x >= 16)) and torch.equal(strict[1], (x <= 3) | (x >= 10))
+    # frames a segment rejected do not count against it: B, rejecting them all, passes everywhere,
+    # so the voxels both pass (all of A) stay contested
+    accepted[1] = False
+    out = segmentation._tie_break(state, state.masks, core, accepted, SegmentationConfig())
+    assert torch.equal(out[0], x <= 9) and bool(out[1].all())
+    # off: the masks as they are
+    off = segmentation._tie_break(state, state.masks, core, accepted, SegmentationConfig(strict_share=0))
+    assert torch.equal(off, state.masks)
+
+
+def test_tie_break_leaves_the_resolution_its_candidates():
+    state, ref_hull, hulls, truth = _bars_state()
+    state.masks[:] = True
+    core = segmentation._cores(state, SegmentationConfig())
+    state.exclusive = segmentation._tie_break(state, state.masks, core, torch.ones(2, 3, dtype=torch.bool),
+                                              SegmentationConfig())
+    seg = segmentation.finish(state, hulls.shape[0], SegmentationConfig())
+    assert seg.ambiguous_voxels == 0 and torch.equal(seg.labels[ref_hull].long(), truth[ref_hull])
+    assert torch.equal(seg.membership.sum(0)[ref_hull] >= 2, seg.labels[ref_hull] == -2)
+    # the resolution chose among the candidate masks (both, everywhere), and still rebuilds the hulls
+    assert torch.equal(seg.resolved[ref_hull].long(), truth[ref_hull])
+    state.masks[0] = False
+    state.exclusive = None
+    seg = segmentation.finish(state, hulls.shape[0], SegmentationConfig())
+    assert bool((seg.resolved[ref_hull] == 2).all())
+
+
+def test_points_no_cluster_took_are_placed_by_the_motions():
+    """Point 6 rides on bar B, point 7 moves half as far as B (equally far from both motions),
+    point 8 drifts off both: 6 joins B, 7 and 8 stay unplaced; point 9, missing in the
+    reference frame, is placed from its first present frame."""
+    grid, ref_hull, hulls, shifts, truth, pts, _ = _sliding_bars()
+    F = pts.shape[0]
+    b = torch.tensor([0.26, 0.08, 0.08])
+    extra = torch.stack([
+        b + shifts,
+        torch.tensor([0.19, 0.08, 0.08]) + shifts / 2,
+        torch.tensor([0.05, 0.08, 0.08]) + torch.tensor([0.0, 0.05, 0.0]) * torch.arange(F)[:, None],
+        b + shifts,
+    ], 1)
+    extra[0, 3] = float("nan")
+    tracks = tracks_from_points3d(torch.cat([pts, extra], 1).double())
+    state = segmentation.start(ref_hull, grid, tracks, 0, ((0, 1, 2), (3, 4, 5)))
+    eye = torch.eye(3, dtype=torch.float64)
+    for f in range(1, F):
+        state.hulls[f] = hulls[f]
+        state.folded.append(f)
+        for seg, shift in zip(state.segments, (torch.zeros(3), shifts[f])):
+            seg.motions[f] = RigidMotion(eye, shift.double())
+            seg.scores[f] = 1.0
+    seg = segmentation.finish(state, F, SegmentationConfig())
+    assert seg.segment_points == ((0, 1, 2), (3, 4, 5, 6, 9))
+    never = segmentation.finish(state, F, SegmentationConfig(placement_distance=0))
+    assert never.segment_points == ((0, 1, 2), (3, 4, 5))

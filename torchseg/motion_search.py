@@ -103,6 +103,9 @@ class MotionSearchConfig:
     """The best this many distinct coarse candidates (2 and 1 points) are refined; the best refined wins."""
     stencil_iterations: int = 12
     """Most moves of a stencil at one step size before the step is halved."""
+    track_region: bool = True
+    """``track_motions``: keep the region voxels each frame's motion moves inside its hull, and refine every frame
+    against what is left (the region tracking of the paper, in one cluster's search)."""
 
     def __post_init__(self):
         for name in ("score_mode", "fine_mode"):
@@ -127,6 +130,8 @@ class MotionSearchConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"motion.{name}: expected an integer >= 1, got {value!r}")
+        if not isinstance(self.track_region, bool):
+            raise ConfigError(f"motion.track_region: expected true or false, got {self.track_region!r}")
         if not isinstance(self.shell_voxels, int) or isinstance(self.shell_voxels, bool) or self.shell_voxels < 0:
             raise ConfigError(f"motion.shell_voxels: expected an integer >= 0, got {self.shell_voxels!r}")
 
@@ -298,6 +303,13 @@ def track_motions(
     frame (e.g. a neighbouring segment's motions) tried besides the previous frame's motion
     and its constant-velocity prediction. Frames run outwards from the reference frame,
     each started from its neighbour towards it.
+
+    With ``config.track_region`` (default) and at least one point, the region is tracked
+    as the paper tracks a segment: after each frame, the region voxels its motion moves outside that frame's hull
+    (trilinear sample below 0.5; a frame that would drop more than 70 % of what is left is
+    not used) leave the region, so a region taken near the points sheds the neighbouring
+    segments' voxels as they move away; then every frame's motion is refined against the
+    final region. The scores are those against the final region.
     """
     check_shape("points", points, ("F", "P", 3))
     check_shape("ref_points", ref_points, (points.shape[1], 3))
@@ -315,8 +327,9 @@ def track_motions(
     scores = torch.zeros(F, dtype=dtype, device=targets.device)
     motions[reference_frame] = RigidMotion.identity(device=targets.device, dtype=dtype)
     ref_hull = targets[reference_frame]
-    scores[reference_frame] = _Scorer.build(region, ref_hull, grid, config, ref_hull=ref_hull).score_one(
-        motions[reference_frame])
+    keep = torch.ones(region.shape[0], dtype=torch.bool, device=region.device)
+    # without points the region alone carries the motion: shrinking it to fit a wrong motion would lock that in
+    tracked = config.track_region and region.shape[0] > 0 and ref_points.shape[0] > 0
     for order in (range(reference_frame + 1, F), range(reference_frame - 1, -1, -1)):
         step = 1 if order.step > 0 else -1
         for k in order:
@@ -328,10 +341,22 @@ def track_motions(
                 inits.append(prev.compose(motions[before].inverse()).compose(prev))
             if guesses is not None:
                 inits.append(guesses[k].to(device=prev.device, dtype=prev.dtype))
-            motion, score = estimate_motion(ref_points, points[k], region, targets[k], grid,
+            motion, score = estimate_motion(ref_points, points[k], region[keep], targets[k], grid,
                                             RigidMotion.stack(inits), config, ref_hull)
             motions[k] = motion
             scores[k] = score
+            if tracked:
+                target = OccupancyTarget(targets[k], grid.origin_tensor(region.device, dtype), grid.voxel_size, dtype)
+                inside = target.sample(motion.apply(region.to(dtype))) >= 0.5
+                if int((keep & inside).sum()) >= 0.3 * int(keep.sum()):
+                    keep &= inside
+    if tracked and not bool(keep.all()):
+        for k in range(F):
+            if k != reference_frame:
+                motions[k], scores[k] = refine_motion(region[keep], targets[k], grid, motions[k], config,
+                                                      ref_hull=ref_hull, ref_points=ref_points, cur_points=points[k])
+    scores[reference_frame] = _Scorer.build(region[keep], ref_hull, grid, config, ref_hull=ref_hull).score_one(
+        motions[reference_frame])
     return RigidMotion.stack(motions), scores
 
 

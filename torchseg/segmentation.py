@@ -30,6 +30,7 @@ from .grid import VoxelGrid
 from .labelling import connected_components
 from .motion import RigidMotion
 from .motion_search import MotionSearchConfig, estimate_motion, refine_motion, region_near_points
+from .scoring import OccupancyTarget
 from .triangulation import Tracks
 
 #: FORMAT.md label values
@@ -65,6 +66,13 @@ class SegmentationConfig:
     """step size of those iterations (in log-assignment per unit of coverage residual)"""
     resolution_smoothness: float = 0.1
     """weight of the resolution's smoothness term (neighbouring voxels alike), relative to the coverage term"""
+    strict_share: float = 0.7
+    """a voxel two segments claim goes to those that move it well inside every frame: to at least this share of its
+    reference fraction inside (hull fractions; without them: the nearest voxel occupied); 0: no tie-break"""
+    placement_distance: float = 0.02
+    """metres: a point no cluster took joins the segment whose motions carry it within this RMS distance (0: never)"""
+    placement_ratio: float = 2.0
+    """... when every other segment's motions leave it at least this many times farther"""
     chunk_bytes: int = 256 * 2**20
     """memory budget (bytes) of the batched voxel-consistency test and of the resolution's splats"""
 
@@ -80,7 +88,7 @@ class SegmentationConfig:
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ConfigError(f"segmentation.{name}: expected an integer >= 0, got {v!r}")
         for name in ("seed_radius_voxels", "min_core_consistency", "new_segment_volume", "new_segment_fraction",
-                     "resolution_step", "resolution_smoothness"):
+                     "resolution_step", "resolution_smoothness", "strict_share", "placement_distance", "placement_ratio"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
                 raise ConfigError(f"segmentation.{name}: expected a finite number >= 0, got {v!r}")
@@ -127,7 +135,7 @@ class SegmentationState:
     next_id: int = 1
     created: int = 0
     consistency: dict = field(default_factory=dict)
-    """(segment id, frame) -> (V,) bool cache"""
+    """(segment id, frame, strict) -> (V,) bool cache of the tolerant and the strict consistency tests"""
     hulls: dict = field(default_factory=dict)
     """frame -> hull (X, Y, Z) bool of each folded frame"""
     targets: dict = field(default_factory=dict)
@@ -135,10 +143,18 @@ class SegmentationState:
     occupancy: dict = field(default_factory=dict)
     """frame -> (X, Y, Z) float fraction of each voxel inside the hull, the motion searches' target, where given"""
 
+    exclusive: torch.Tensor | None = None
+    """(S, V) bool: ``masks`` after the tie-break of contested voxels (the labels); None: as ``masks``"""
+
     @property
     def claims(self) -> torch.Tensor:
-        """(V,) how many segments claim each reference hull voxel."""
+        """(V,) how many segments' candidate masks claim each reference hull voxel."""
         return self.masks.sum(0)
+
+    @property
+    def label_masks(self) -> torch.Tensor:
+        """(S, V) bool: the masks the labels come from (after the tie-break)."""
+        return self.masks if self.exclusive is None else self.exclusive
 
 
 @dataclass(frozen=True)
@@ -239,18 +255,19 @@ def finish(state: SegmentationState, frames: int, config: SegmentationConfig) ->
     grid, dev = state.grid, state.ref_hull.device
     X, Y, Z = grid.shape
     labels = torch.full(grid.shape, OUTSIDE, dtype=torch.int16, device=dev)
-    claims = state.claims
+    masks = state.label_masks
+    claims = masks.sum(0)
     ids = torch.tensor([s.id for s in state.segments], dtype=torch.int16, device=dev)
     vox_label = torch.full((claims.shape[0],), UNASSIGNED, dtype=torch.int16, device=dev)
     if S:
-        owner = state.masks.to(torch.int8).argmax(0)
+        owner = masks.to(torch.int8).argmax(0)
         vox_label = torch.where(claims == 1, ids[owner], vox_label)
     vox_label = torch.where(claims >= 2, torch.full_like(vox_label, AMBIGUOUS), vox_label)
     _scatter(labels, state.hull_index, vox_label)
     membership = torch.zeros(S, X, Y, Z, dtype=torch.bool, device=dev)
     if S:
         idx = state.hull_index
-        membership[:, idx[:, 0], idx[:, 1], idx[:, 2]] = state.masks
+        membership[:, idx[:, 0], idx[:, 1], idx[:, 2]] = masks
     resolved, confidence = _resolve(state, config)
     resolved_grid = torch.full(grid.shape, OUTSIDE, dtype=torch.int16, device=dev)
     _scatter(resolved_grid, state.hull_index, ids[resolved] if S else torch.full_like(resolved, OUTSIDE))
@@ -259,14 +276,14 @@ def finish(state: SegmentationState, frames: int, config: SegmentationConfig) ->
     motions, scores = _all_frames(state, F)
     return Segmentation(
         grid=grid, labels=labels, membership=membership, resolved=resolved_grid, confidence=confidence_grid,
-        segment_ids=tuple(s.id for s in state.segments), segment_points=tuple(s.points for s in state.segments),
+        segment_ids=tuple(s.id for s in state.segments), segment_points=_place_points(state, motions, config),
         motions=motions, scores=scores, skipped=tuple(tuple(sorted(s.skipped)) for s in state.segments),
     )
 
 
 def counts(state: SegmentationState) -> dict:
-    """Ambiguous and unassigned voxel counts and the number of segments, now."""
-    claims = state.claims
+    """Ambiguous and unassigned voxel counts (of the labels) and the number of segments, now."""
+    claims = state.label_masks.sum(0)
     return {"ambiguous_voxels": int((claims >= 2).sum()), "unassigned_voxels": int((claims == 0).sum()),
             "segments": len(state.segments)}
 
@@ -298,6 +315,7 @@ def _add_segment(state: SegmentationState, points: tuple[int, ...], origin=None)
     state.next_id += 1
     state.segments.append(seg)
     state.masks = torch.cat([state.masks, state.ref_hull.new_ones(1, state.masks.shape[1])])
+    state.exclusive = None
     return seg
 
 
@@ -313,6 +331,7 @@ def _follow_splits(state, clusters, config, motion_config) -> None:
     rows = [i for i, seg in enumerate(state.segments) if seg in keep]
     state.segments = keep
     state.masks = state.masks[rows]
+    state.exclusive = None
     for seg in removed:
         for k in [k for k in state.consistency if k[0] == seg.id]:
             del state.consistency[k]
@@ -398,47 +417,100 @@ def _neighbour_motions(state, seg: Segment, frame: int) -> list[RigidMotion]:
 
 # masks -------------------------------------------------------------------------------
 
-def _consistent_rows(state, config) -> torch.Tensor:
-    """(S, T, V) bool: voxel consistency of each segment in each folded frame but the reference."""
+def _consistent_rows(state, config, strict: bool = False) -> torch.Tensor:
+    """(S, T, V) bool: voxel consistency of each segment in each folded frame but the reference.
+
+    strict: the tie-break test (``_lands_well_inside``) instead of the tolerant one.
+    """
     frames = state.folded[1:]
     S, V = len(state.segments), state.hull_points.shape[0]
     out = torch.ones(S, len(frames), V, dtype=torch.bool, device=state.ref_hull.device)
     todo = [(s, t) for s in range(S) for t in range(len(frames))
-            if (state.segments[s].id, frames[t]) not in state.consistency]
+            if (state.segments[s].id, frames[t], strict) not in state.consistency]
     for t, frame in enumerate(frames):
         rows = [s for s, tt in todo if tt == t]
         if rows:
             motions = RigidMotion.stack([state.segments[s].motions[frame] for s in rows])
-            inside = lands_inside(state.hull_points, motions, state.targets[frame], state.grid,
-                                  config.tolerance_voxels, config.chunk_bytes)
+            if strict:
+                inside = _lands_well_inside(state, motions, frame, config)
+            else:
+                inside = lands_inside(state.hull_points, motions, state.targets[frame], state.grid,
+                                      config.tolerance_voxels, config.chunk_bytes)
             for s, row in zip(rows, inside):
-                state.consistency[(state.segments[s].id, frame)] = row
+                state.consistency[(state.segments[s].id, frame, strict)] = row
         for s in range(S):
-            out[s, t] = state.consistency[(state.segments[s].id, frame)]
+            out[s, t] = state.consistency[(state.segments[s].id, frame, strict)]
     return out
 
 
+def _lands_well_inside(state, motions: RigidMotion, frame: int, config) -> torch.Tensor:
+    """(K, V) bool: the reference hull voxels that motions (K,) move well inside the frame's hull.
+
+    With the hull fractions of the reference and the frame: the frame's trilinear fraction
+    at the moved centre is at least ``strict_share`` times the voxel's own reference
+    fraction (an interior voxel must land 70 % inside at the default, a voxel the surface
+    cuts less). Without them: the nearest voxel of the frame's hull is occupied.
+    """
+    if frame not in state.occupancy or state.reference_frame not in state.occupancy:
+        return lands_inside(state.hull_points, motions, state.hulls[frame], state.grid, 0, config.chunk_bytes)
+    idx = state.hull_index
+    own = state.occupancy[state.reference_frame][idx[:, 0], idx[:, 1], idx[:, 2]].to(state.hull_points.dtype)
+    target = OccupancyTarget(state.occupancy[frame], state.grid.origin_tensor(state.hull_points.device, state.hull_points.dtype),
+                             state.grid.voxel_size, state.hull_points.dtype)
+    # a loop over the segments' motions (K ~ 10); the voxels stay batched
+    rows = [target.sample(motions[k].apply(state.hull_points)) >= config.strict_share * own
+            for k in range(motions.batch_shape[0])]
+    return torch.stack(rows) if rows else torch.zeros(0, own.shape[0], dtype=torch.bool, device=own.device)
+
+
 def _update_masks(state, config) -> None:
-    """Masks from the motion histories: consistent in every accepted frame and connected to the seeds."""
+    """Masks from the motion histories: consistent in every accepted frame and connected to the seeds.
+
+    A voxel that several masks hold goes to the segments that also pass the strict test
+    (``_lands_well_inside``) in all their accepted frames, when any does.
+    """
     S = len(state.segments)
+    state.exclusive = None
     if S == 0 or len(state.folded) < 2:
         return
     rows = _consistent_rows(state, config)  # (S, T, V)
     frames = state.folded[1:]
     core = _cores(state, config)  # (S, V) voxels each segment should keep
+    accepted = torch.ones(S, len(frames), dtype=torch.bool, device=rows.device)
     masks = []
     for s, seg in enumerate(state.segments):  # a loop over segments (S ~ 10); voxels stay batched
         core_count = int(core[s].sum())
-        keep = torch.ones_like(core[s])
         seg.skipped = set()
         for t, frame in enumerate(frames):
             frac = float((rows[s, t] & core[s]).sum()) / max(core_count, 1)
             if core_count and frac < config.min_core_consistency:
                 seg.skipped.add(frame)
-                continue
-            keep &= rows[s, t]
+                accepted[s, t] = False
+        keep = (rows[s] | ~accepted[s, :, None]).all(0)
         masks.append(_connected_to(state, keep, core[s], config))
     state.masks = torch.stack(masks)
+    state.exclusive = _tie_break(state, state.masks, core, accepted, config)
+
+
+def _tie_break(state, masks: torch.Tensor, core: torch.Tensor, accepted: torch.Tensor, config) -> torch.Tensor:
+    """(S, V) bool: ``masks`` where a voxel several hold is kept only by those that pass the strict test.
+
+    A segment whose motions move a contested voxel only into the margin of some frame's hull
+    (the tolerant test) loses it to the segments whose motions keep it well inside every
+    accepted frame (``_lands_well_inside``); when none does, the voxel stays ambiguous.
+    The candidate masks themselves (the resolution's choices) are left as they are.
+    """
+    S = masks.shape[0]
+    if config.strict_share > 0 and S > 1:
+        contested = masks.sum(0) >= 2
+        if bool(contested.any()):
+            strict = (_consistent_rows(state, config, strict=True) | ~accepted[:, :, None]).all(1)  # (S, V)
+            holds = masks & strict
+            lose = masks & contested & ~strict & (holds.sum(0) >= 1)
+            if bool(lose.any()):
+                masks = torch.stack([_connected_to(state, masks[s] & ~lose[s], core[s], config) if bool(lose[s].any())
+                                     else masks[s] for s in range(S)])
+    return masks
 
 
 def _cores(state, config) -> torch.Tensor:
@@ -503,6 +575,7 @@ def _prune_pointless(state, config) -> None:
         return
     state.segments = [state.segments[s] for s in keep]
     state.masks = state.masks[keep]
+    state.exclusive = None
     _update_masks(state, config)
 
 
@@ -790,6 +863,48 @@ def _dilate(mask: torch.Tensor, r: float) -> torch.Tensor:
 
 def _scatter(volume: torch.Tensor, index: torch.Tensor, values: torch.Tensor) -> None:
     volume[index[:, 0], index[:, 1], index[:, 2]] = values.to(volume.dtype)
+
+
+def _place_points(state, motions: RigidMotion, config: SegmentationConfig) -> tuple[tuple[int, ...], ...]:
+    """Each segment's points, with the points that no cluster took placed by the segments' motions.
+
+    A point the rigidity test leaves undecided (near a joint its distances to two clusters
+    stay within noise) is carried from its first present folded frame through the other
+    folded frames by every segment's motions (S, F); it joins the segment that keeps it
+    closest to its track (RMS over the frames it is present in) when that RMS is within
+    ``placement_distance`` and every other segment's is ``placement_ratio`` times larger.
+    The motions were estimated without it; a point that fits no segment stays unplaced.
+    """
+    own = [set(s.points) for s in state.segments]
+    tracks = state.tracks
+    taken = set().union(*own)
+    free = [n for n in range(tracks.points.shape[1]) if n not in taken]
+    if not free or not own or config.placement_distance == 0:
+        return tuple(tuple(sorted(p)) for p in own)
+    dev = tracks.points.device
+    frames = torch.tensor(sorted(state.folded), device=dev)
+    free_t = torch.tensor(free, device=dev)
+    P = tracks.points[frames][:, free_t]  # (K, U, 3)
+    present = tracks.present[frames][:, free_t]  # (K, U)
+    U = len(free)
+    anchor = present.to(torch.int8).argmax(0)  # (U,) the first present frame
+    R = motions.R[:, frames].to(dev, P.dtype)  # (S, K, 3, 3)
+    t = motions.t[:, frames].to(dev, P.dtype)  # (S, K, 3)
+    columns = torch.arange(U, device=dev)
+    ref = (R[:, anchor].transpose(-1, -2) @ (P[anchor, columns] - t[:, anchor])[..., None])[..., 0]  # (S, U, 3)
+    moved = (R[:, :, None] @ ref[:, None, :, :, None])[..., 0] + t[:, :, None]  # (S, K, U, 3)
+    used = present & (torch.arange(len(frames), device=dev)[:, None] != anchor)  # (K, U)
+    squared = torch.where(used, (moved - P.nan_to_num()).square().sum(-1), 0).sum(1)  # (S, U)
+    rms = (squared / used.sum(0).clamp(min=1)).sqrt()
+    if rms.shape[0] > 1:
+        two = rms.topk(2, dim=0, largest=False)
+        best, nearest, runner_up = two.values[0], two.indices[0], two.values[1]
+    else:
+        best, nearest, runner_up = rms[0], torch.zeros(U, dtype=torch.long, device=dev), torch.full_like(rms[0], math.inf)
+    placed = used.any(0) & (best <= config.placement_distance) & (runner_up >= config.placement_ratio * best)
+    for u in placed.nonzero()[:, 0].tolist():
+        own[int(nearest[u])].add(free[u])
+    return tuple(tuple(sorted(p)) for p in own)
 
 
 def _all_frames(state, F: int) -> tuple[RigidMotion, torch.Tensor]:

@@ -314,7 +314,10 @@ def _add_segment(state: SegmentationState, points: tuple[int, ...], origin=None)
     seg.scores[state.reference_frame] = 1.0
     state.next_id += 1
     state.segments.append(seg)
-    state.masks = torch.cat([state.masks, state.ref_hull.new_ones(1, state.masks.shape[1])])
+    # a segment claims the hull until its first masks are computed; one found as unclaimed volume claims that
+    # region only, which its first searches then score
+    row = state.ref_hull.new_ones(1, state.masks.shape[1]) if origin is None else origin[None]
+    state.masks = torch.cat([state.masks, row])
     state.exclusive = None
     return seg
 

@@ -416,6 +416,8 @@ def test_config_validation():
         MotionSearchConfig(so3_grid_size=0)
     with pytest.raises(ConfigError, match="motion.shell_voxels"):
         MotionSearchConfig(shell_voxels=-1)
+    with pytest.raises(ConfigError, match="motion.track_region: expected true or false"):
+        MotionSearchConfig(track_region="yes")
 
 
 def test_empty_region_scores_zero(toy):

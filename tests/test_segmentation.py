@@ -132,6 +132,9 @@ def test_resolution_config_is_validated():
     for bad in ({"resolution_iterations": -1}, {"resolution_step": float("nan")}, {"resolution_smoothness": -0.1}):
         with pytest.raises(ConfigError, match="segmentation.resolution"):
             SegmentationConfig(**bad)
+    for bad in ({"strict_share": -0.5}, {"placement_distance": float("inf")}, {"placement_ratio": 0.5}):
+        with pytest.raises(ConfigError, match=f"segmentation.{next(iter(bad))}"):
+            SegmentationConfig(**bad)
 
 
 @pytest.mark.parametrize("fractions", [False, True])

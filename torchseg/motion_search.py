@@ -305,9 +305,9 @@ def track_motions(
     each started from its neighbour towards it.
 
     With ``config.track_region`` (default) and at least one point, the region is tracked
-    as the paper tracks a segment: after each frame, the region voxels its motion moves outside that frame's hull
-    (trilinear sample below 0.5; a frame that would drop more than 70 % of what is left is
-    not used) leave the region, so a region taken near the points sheds the neighbouring
+    as the paper tracks a segment: after each frame, the region voxels its motion moves
+    outside that frame's hull (trilinear sample below 0.5; a frame that would drop more
+    than 70 % of what is left is not used) leave the region, so a region taken near the points sheds the neighbouring
     segments' voxels as they move away; then every frame's motion is refined against the
     final region. The scores are those against the final region.
     """

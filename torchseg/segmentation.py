@@ -10,7 +10,11 @@ seeds (the voxels at its observation points). Masks only shrink as frames accrue
 region claimed by two segments near a joint shrinks. Labels (FORMAT.md): -1 outside the
 hull, 0 unassigned, -2 ambiguous, k >= 1 segment k. Past the paper, a final resolution
 gives every hull voxel one segment: the assignment under which the segments, moved by
-their motions, best rebuild every folded frame's hull (``_resolve``).
+their motions, best rebuild every folded frame's hull (``_resolve``). The labels also
+break ties: a voxel several masks claim goes to the segments whose motions keep it well
+inside every frame's hull by a stricter, anti-aliased test (``_tie_break``), when any
+does. Points the rigidity clustering left undecided are placed at the end by the
+segments' motions (``_place_points``).
 
 The state is kept per segment as its motion history; masks are recomputed from that
 history after each fold, from per-(segment, frame) consistency rows that are cached,
@@ -77,6 +81,10 @@ class SegmentationConfig:
     """memory budget (bytes) of the batched voxel-consistency test and of the resolution's splats"""
 
     def __post_init__(self):
+        if not (isinstance(self.placement_ratio, (int, float)) and self.placement_ratio >= 1
+                and math.isfinite(self.placement_ratio)):
+            raise ConfigError(f"segmentation.placement_ratio: expected a finite number >= 1, "
+                              f"got {self.placement_ratio!r}")
         if self.refine_motions not in REFINE_CHOICES:
             raise ConfigError(f"segmentation.refine_motions: expected one of {REFINE_CHOICES}, "
                               f"got {self.refine_motions!r}")
@@ -88,7 +96,7 @@ class SegmentationConfig:
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ConfigError(f"segmentation.{name}: expected an integer >= 0, got {v!r}")
         for name in ("seed_radius_voxels", "min_core_consistency", "new_segment_volume", "new_segment_fraction",
-                     "resolution_step", "resolution_smoothness", "strict_share", "placement_distance", "placement_ratio"):
+                     "resolution_step", "resolution_smoothness", "strict_share", "placement_distance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
                 raise ConfigError(f"segmentation.{name}: expected a finite number >= 0, got {v!r}")
@@ -375,7 +383,8 @@ def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:
                                           ref_hull=ref_hull, ref_points=ref_pts, cur_points=cur_pts)
     seg.motions[frame] = motion
     seg.scores[frame] = float(score)
-    state.consistency.pop((seg.id, frame), None)
+    for strict in (False, True):  # the consistency rows of the old motion
+        state.consistency.pop((seg.id, frame, strict), None)
 
 
 def _region(state, seg: Segment, config, motion_config) -> torch.Tensor:
@@ -458,10 +467,11 @@ def _lands_well_inside(state, motions: RigidMotion, frame: int, config) -> torch
         return lands_inside(state.hull_points, motions, state.hulls[frame], state.grid, 0, config.chunk_bytes)
     idx = state.hull_index
     own = state.occupancy[state.reference_frame][idx[:, 0], idx[:, 1], idx[:, 2]].to(state.hull_points.dtype)
-    target = OccupancyTarget(state.occupancy[frame], state.grid.origin_tensor(state.hull_points.device, state.hull_points.dtype),
-                             state.grid.voxel_size, state.hull_points.dtype)
+    points = state.hull_points
+    target = OccupancyTarget(state.occupancy[frame], state.grid.origin_tensor(points.device, points.dtype),
+                             state.grid.voxel_size, points.dtype)
     # a loop over the segments' motions (K ~ 10); the voxels stay batched
-    rows = [target.sample(motions[k].apply(state.hull_points)) >= config.strict_share * own
+    rows = [target.sample(motions[k].apply(points)) >= config.strict_share * own
             for k in range(motions.batch_shape[0])]
     return torch.stack(rows) if rows else torch.zeros(0, own.shape[0], dtype=torch.bool, device=own.device)
 
@@ -899,11 +909,10 @@ def _place_points(state, motions: RigidMotion, config: SegmentationConfig) -> tu
     used = present & (torch.arange(len(frames), device=dev)[:, None] != anchor)  # (K, U)
     squared = torch.where(used, (moved - P.nan_to_num()).square().sum(-1), 0).sum(1)  # (S, U)
     rms = (squared / used.sum(0).clamp(min=1)).sqrt()
-    if rms.shape[0] > 1:
-        two = rms.topk(2, dim=0, largest=False)
-        best, nearest, runner_up = two.values[0], two.indices[0], two.values[1]
-    else:
-        best, nearest, runner_up = rms[0], torch.zeros(U, dtype=torch.long, device=dev), torch.full_like(rms[0], math.inf)
+    # with one segment only, the runner-up is "infinitely far"
+    rms = torch.cat([rms, torch.full_like(rms[:1], math.inf)]) if rms.shape[0] == 1 else rms
+    two = rms.topk(2, dim=0, largest=False)
+    best, nearest, runner_up = two.values[0], two.indices[0], two.values[1]
     placed = used.any(0) & (best <= config.placement_distance) & (runner_up >= config.placement_ratio * best)
     for u in placed.nonzero()[:, 0].tolist():
         own[int(nearest[u])].add(free[u])

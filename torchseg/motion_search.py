@@ -323,6 +323,7 @@ def track_motions(
     if guesses is not None and tuple(guesses.batch_shape) != (F,):
         raise ShapeError(f"guesses: expected a RigidMotion of batch shape ({F},), got {tuple(guesses.batch_shape)}")
     dtype = region.dtype if region.is_floating_point() else torch.float32
+    region = region.to(device=targets.device, dtype=dtype)  # the searches and the region tracking run there
     motions: list[RigidMotion | None] = [None] * F
     scores = torch.zeros(F, dtype=dtype, device=targets.device)
     motions[reference_frame] = RigidMotion.identity(device=targets.device, dtype=dtype)
@@ -347,7 +348,7 @@ def track_motions(
             scores[k] = score
             if tracked:
                 target = OccupancyTarget(targets[k], grid.origin_tensor(region.device, dtype), grid.voxel_size, dtype)
-                inside = target.sample(motion.apply(region.to(dtype))) >= 0.5
+                inside = target.sample(motion.apply(region)) >= 0.5
                 if int((keep & inside).sum()) >= 0.3 * int(keep.sum()):
                     keep &= inside
     if tracked and not bool(keep.all()):

@@ -64,6 +64,19 @@ def test_coverage_gradient_is_the_gradient_of_the_energy(seed):
     assert torch.allclose(small.gradient(q), q_ref.grad, atol=1e-10)
 
 
+@pytest.mark.parametrize("chunk_bytes", [256 * 2**20, 2048])
+def test_coverage_with_fixed_pairs_gives_the_same_gradient(chunk_bytes):
+    """Pairs of voxels only one segment may take keep weight 1: taking their splat off the targets
+    once changes nothing for the others, and their own entries are 0."""
+    points, motions, hulls, grid, segment, voxel, q = _random_problem(2)
+    single = torch.bincount(voxel, minlength=points.shape[0])[voxel] == 1
+    assert bool(single.any()) and not bool(single.all())
+    q = torch.where(single, torch.ones_like(q), q)
+    full = CoverageFit(points, motions, hulls, grid, segment, voxel, chunk_bytes).gradient(q)
+    fast = CoverageFit(points, motions, hulls, grid, segment, voxel, chunk_bytes, fixed=single).gradient(q)
+    assert torch.allclose(fast[~single], full[~single], atol=1e-12) and bool((fast[single] == 0).all())
+
+
 def _sliding_bars(frames=4):
     """Two 8 x 4 x 4 voxel bars end to end along x: A stays, B slides away along x by 2 voxels a frame."""
     voxel = 0.02

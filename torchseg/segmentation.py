@@ -663,7 +663,9 @@ def _resolve(state, config) -> tuple[torch.Tensor, torch.Tensor]:
     if frames:
         hulls = torch.stack([state.hulls[f] for f in frames])
         motions = RigidMotion.stack([RigidMotion.stack([seg.motions[f] for f in frames]) for seg in state.segments])
-        coverage = CoverageFit(state.hull_points, motions, hulls, state.grid, seg_of, vox_of, config.chunk_bytes)
+        single = (allowed.sum(0) == 1)[vox_of]  # pairs whose weight stays 1
+        coverage = CoverageFit(state.hull_points, motions, hulls, state.grid, seg_of, vox_of, config.chunk_bytes,
+                               fixed=single)
     neighbours = _face_neighbours(state)
     for _ in range(config.resolution_iterations):
         q = log_q.exp()
@@ -708,21 +710,35 @@ class CoverageFit:
     indices) of every pair's moved point weighted by q (P,); mass splatted beyond the grid
     counts as over-covering, with a residual of 1. The splat corners are computed once and
     kept when they fit ``chunk_bytes``, else recomputed chunk by chunk at each call.
+
+    fixed (P,) bool, optional: pairs whose weight stays 1 (a voxel only one segment may
+    take). Their splat is taken off the targets once, so each call splats and gathers only
+    the other pairs; their gradient entries are 0.
     """
 
     PAIR_BYTES = 512  # corner indices, weights and their intermediates per pair
 
     def __init__(self, points: torch.Tensor, motions: RigidMotion, hulls: torch.Tensor, grid: VoxelGrid,
-                 segment: torch.Tensor, voxel: torch.Tensor, chunk_bytes: int = 256 * 2**20):
+                 segment: torch.Tensor, voxel: torch.Tensor, chunk_bytes: int = 256 * 2**20,
+                 fixed: torch.Tensor | None = None):
         self.points, self.motions, self.grid = points, motions, grid
-        self.segment, self.voxel = segment, voxel
+        self.pairs = segment.shape[0]
+        self.free = None if fixed is None else (~fixed).nonzero()[:, 0]
         self.cells = hulls[0].numel()
-        self.chunks = torch.arange(segment.shape[0], device=segment.device).split(
-            max(1, chunk_bytes // self.PAIR_BYTES))
         T = hulls.shape[0]
         # the hull of each frame, with one cell more for everything beyond the grid
         self.targets = torch.cat([hulls.reshape(T, -1), hulls.new_zeros(T, 1)], 1).to(points.dtype)
         self.frames = T
+        step = max(1, chunk_bytes // self.PAIR_BYTES)
+        if fixed is not None:  # the fixed pairs' coverage, taken off the targets once
+            self.segment, self.voxel = segment[fixed], voxel[fixed]
+            for t in range(T):
+                for c in torch.arange(self.segment.shape[0], device=segment.device).split(step):
+                    lin, w = self._corners(t, c)
+                    self.targets[t].index_add_(0, lin.reshape(-1), -w.reshape(-1))
+            segment, voxel = segment[self.free], voxel[self.free]
+        self.segment, self.voxel = segment, voxel
+        self.chunks = torch.arange(segment.shape[0], device=segment.device).split(step)
         kept = segment.shape[0] * T * 8 * 2 * (8 + points.element_size()) <= chunk_bytes
         self._kept = [self._compact(t) for t in range(T)] if kept else None
 
@@ -746,6 +762,13 @@ class CoverageFit:
 
     def gradient(self, q: torch.Tensor) -> torch.Tensor:
         """(P,) the gradient of the coverage term at the assignment weights q (P,)."""
+        if self.free is not None:
+            out = torch.zeros_like(q)
+            out[self.free] = self._gradient(q[self.free])
+            return out
+        return self._gradient(q)
+
+    def _gradient(self, q: torch.Tensor) -> torch.Tensor:
         grad = torch.zeros_like(q)
         for t in range(self.frames):  # a loop over frames; pairs are batched in chunks
             target, beyond, corners = self._kept[t] if self._kept is not None else self._whole(t)

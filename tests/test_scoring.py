@@ -271,3 +271,16 @@ def test_compiled_backend_equals_eager():
     v = (torch.arange(333) % 3 == 0).float()
     torch.testing.assert_close(score_rigid_motions(*args, values=v, backend="compiled"),
                                score_rigid_motions(*args, values=v), rtol=0, atol=1e-6)
+
+
+def test_cached_target_is_shared_until_the_tensor_changes():
+    from torchseg.scoring import OccupancyTarget
+
+    occ = torch.zeros(4, 5, 6)
+    a = OccupancyTarget.cached(occ, (0.0, 0.0, 0.0), 0.1)
+    assert OccupancyTarget.cached(occ, (0.0, 0.0, 0.0), 0.1) is a
+    assert OccupancyTarget.cached(occ, (0.0, 0.0, 0.0), 0.2) is not a  # another grid
+    assert OccupancyTarget.cached(occ.clone(), (0.0, 0.0, 0.0), 0.1) is not a  # another tensor
+    occ[1, 2, 3] = 1.0  # an in-place change
+    b = OccupancyTarget.cached(occ, (0.0, 0.0, 0.0), 0.1)
+    assert b is not a and float(b.sample(torch.tensor([[0.1, 0.2, 0.3]]))[0]) == 1.0

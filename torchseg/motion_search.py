@@ -533,7 +533,7 @@ class _Scorer:
         self.config = config
         dtype = region.dtype
         points, weights, values = _band(region, grid, ref_hull, config, weights)
-        coarse = OccupancyTarget(target, grid.origin, grid.voxel_size, dtype=dtype)
+        coarse = OccupancyTarget.cached(target, grid.origin, grid.voxel_size, dtype=dtype)
         self.full = coarse.region(points, weights, values)
         V = points.shape[0]
         stride = -(-V // config.coarse_max_points) if V else 1
@@ -545,10 +545,10 @@ class _Scorer:
         # fractions are already smooth below the voxel size; blurring them only loses detail
         sigma = config.fine_blur_voxels if target.dtype == torch.bool else 0.0
         if sigma > 0:
-            fine = OccupancyTarget(_blur(target, sigma, dtype), grid.origin, grid.voxel_size, dtype=dtype)
+            fine = OccupancyTarget.cached(_blur(target, sigma, dtype), grid.origin, grid.voxel_size, dtype=dtype)
             if ref_hull is not None:
-                blurred = OccupancyTarget(_blur(ref_hull.to(target.device), sigma, dtype),
-                                          grid.origin, grid.voxel_size, dtype=dtype)
+                blurred = OccupancyTarget.cached(_blur(ref_hull.to(target.device), sigma, dtype),
+                                                 grid.origin, grid.voxel_size, dtype=dtype)
                 values = blurred.sample(points, config.fine_mode)
             self.fine_region = fine.region(points, weights, values)
         else:

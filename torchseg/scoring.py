@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 import warnings
+import weakref
 
 import torch
 import torch.nn.functional as F
@@ -138,6 +139,24 @@ class OccupancyTarget:
         if self.table.numel() >= 2 / torch.finfo(dtype).eps:
             raise ShapeError(f"occupancy: grid of {self.table.numel()} padded voxels is too large for {dtype}")
 
+    @classmethod
+    def cached(cls, occupancy: torch.Tensor, origin, voxel_size: float, dtype=torch.float32) -> OccupancyTarget:
+        """``OccupancyTarget(...)``, shared by calls on the very same, unchanged tensor.
+
+        A search scores one frame's hull for every segment: the last few targets are kept,
+        keyed by the tensor object and its version counter (an in-place change rebuilds).
+        ``origin`` must be a sequence of 3 numbers here.
+        """
+        key = (id(occupancy), occupancy._version, tuple(float(o) for o in origin), float(voxel_size), dtype)
+        hit = _TARGETS.get(key)
+        if hit is not None and hit[0]() is occupancy:
+            return hit[1]
+        target = cls(occupancy, origin, voxel_size, dtype)
+        if len(_TARGETS) >= _TARGET_CACHE_SIZE:
+            _TARGETS.pop(next(iter(_TARGETS)))
+        _TARGETS[key] = (weakref.ref(occupancy), target)
+        return target
+
     @property
     def device(self) -> torch.device:
         return self.table.device
@@ -160,6 +179,10 @@ class OccupancyTarget:
                values: torch.Tensor | None = None) -> ScoredRegion:
         """Prepare region points (V, 3) (weights (V,), values (V,)) for scoring against this target."""
         return ScoredRegion(self, points, weights, values)
+
+
+_TARGET_CACHE_SIZE = 8
+_TARGETS: dict = {}
 
 
 class ScoredRegion:

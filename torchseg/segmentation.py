@@ -468,8 +468,7 @@ def _lands_well_inside(state, motions: RigidMotion, frame: int, config) -> torch
     idx = state.hull_index
     own = state.occupancy[state.reference_frame][idx[:, 0], idx[:, 1], idx[:, 2]].to(state.hull_points.dtype)
     points = state.hull_points
-    target = OccupancyTarget(state.occupancy[frame], state.grid.origin_tensor(points.device, points.dtype),
-                             state.grid.voxel_size, points.dtype)
+    target = OccupancyTarget.cached(state.occupancy[frame], state.grid.origin, state.grid.voxel_size, points.dtype)
     # a loop over the segments' motions (K ~ 10); the voxels stay batched
     rows = [target.sample(motions[k].apply(points)) >= config.strict_share * own
             for k in range(motions.batch_shape[0])]

@@ -307,9 +307,10 @@ def track_motions(
     With ``config.track_region`` (default) and at least one point, the region is tracked
     as the paper tracks a segment: after each frame, the region voxels its motion moves
     outside that frame's hull (trilinear sample below 0.5; a frame that would drop more
-    than 70 % of what is left is not used) leave the region, so a region taken near the points sheds the neighbouring
-    segments' voxels as they move away; then every frame's motion is refined against the
-    final region. The scores are those against the final region.
+    than 70 % of what is left is not used) leave the region, so a region taken near the
+    points sheds the neighbouring segments' voxels as they move away; then every frame's
+    motion is refined against the final region, and the scores are those against it.
+    Without points the region alone carries the motion and is kept whole.
     """
     check_shape("points", points, ("F", "P", 3))
     check_shape("ref_points", ref_points, (points.shape[1], 3))

@@ -57,11 +57,14 @@ def test_arm_outputs_are_consistent(arm):
     assert (torch.tensor(kin.joints[0].center, dtype=torch.float64) - true).norm() < 0.01
 
 
-# measured at 2 cm: arm_hand 0.961 (the hand, one point, limits it), chain 0.948; the aim is 0.92
-@pytest.mark.parametrize("preset, minimum", [("arm_hand", 0.94), ("chain", 0.93)])
-def test_presets_reach_their_iou(preset, minimum):
+# measured at 2 cm: arm_hand 0.944 (the hand, one point, 40 voxels, limits it), chain 0.948; the aim is
+# 0.92. The hand's motion, refined against its own voxels once all frames are folded: 5.1 degrees at
+# worst (10.4 without that last pass); the other segments have 3+ points
+@pytest.mark.parametrize("preset, minimum, max_deg", [("arm_hand", 0.93, 7.0), ("chain", 0.93, 0.5)])
+def test_presets_reach_their_iou(preset, minimum, max_deg):
     syn, result, acc = _run(preset)
     assert acc["mean_iou"] >= minimum, acc
+    assert acc["max_rotation_deg"] < max_deg and acc["max_translation_mm"] < 5.0, acc
     assert len(result.segmentation.segment_ids) == len(syn.truth.segment_names)
 
 
@@ -69,6 +72,7 @@ def test_hidden_hand_is_found_as_a_segment_without_points():
     syn, result, acc = _run("arm_hand", hidden_segments=("hand",))
     hand = next(r for r in acc["segments"] if r["name"] == "hand")
     assert hand["iou"] >= 0.8, acc
+    assert hand["rotation_deg"] < 7.0 and hand["translation_mm"] < 8.0, acc  # measured 5.3 deg, 5.6 mm
     sid = hand["match"]
     index = result.segmentation.segment_ids.index(sid)
     assert result.segmentation.segment_points[index] == ()

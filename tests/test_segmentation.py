@@ -7,6 +7,7 @@ import torch
 from torchseg import segmentation
 from torchseg.grid import VoxelGrid
 from torchseg.motion import RigidMotion, axis_angle_to_matrix
+from torchseg.motion_search import MotionSearchConfig
 from torchseg.segmentation import CoverageFit, SegmentationConfig
 from torchseg.triangulation import tracks_from_points3d
 
@@ -223,3 +224,34 @@ def test_points_no_cluster_took_are_placed_by_the_motions():
     assert seg.segment_points == ((0, 1, 2), (3, 4, 5, 6, 9))
     never = segmentation.finish(state, F, SegmentationConfig(placement_distance=0))
     assert never.segment_points == ((0, 1, 2), (3, 4, 5))
+
+
+def test_refine_history_refines_every_frame_against_the_final_voxels():
+    """Bar B with one point: its motions, turned 4 degrees about that point in every frame, come
+    back to the truth once refined against B's own voxels; "never" leaves them."""
+    from torchseg.motion import rotation_angle
+
+    grid, ref_hull, hulls, shifts, truth, pts, _ = _sliding_bars()
+    tracks = tracks_from_points3d(pts.double())
+    state = segmentation.start(ref_hull, grid, tracks, 0, ((0, 1, 2), (3,)))
+    eye = torch.eye(3, dtype=torch.float64)
+    turn = axis_angle_to_matrix(torch.tensor([0.0, 0.0, 4.0 * torch.pi / 180], dtype=torch.float64))
+    p = pts[0, 3].double()
+    for f in range(1, hulls.shape[0]):
+        state.hulls[f] = hulls[f]
+        state.targets[f] = segmentation.tolerance_table(hulls[f], 1)
+        state.folded.append(f)
+        a, b = state.segments
+        a.motions[f] = RigidMotion(eye, torch.zeros(3, dtype=torch.float64))
+        b.motions[f] = RigidMotion(turn, shifts[f].double() + p - turn @ p)  # about the point, moved
+        a.scores[f] = b.scores[f] = 1.0
+    config = SegmentationConfig()
+    segmentation._update_masks(state, config)
+    before = {f: state.segments[1].motions[f] for f in state.folded[1:]}
+    segmentation.refine_history(state, SegmentationConfig(refine_motions="never"), MotionSearchConfig())
+    assert all(state.segments[1].motions[f] is before[f] for f in before)
+    segmentation.refine_history(state, config, MotionSearchConfig())
+    for f in state.folded[1:]:
+        m = state.segments[1].motions[f]
+        assert float(rotation_angle(m.R)) < 0.5 * torch.pi / 180
+        assert float((m.apply(p[None])[0] - (p + shifts[f].double())).norm()) < 1e-6  # still about its point

@@ -4,7 +4,8 @@
 2. 3-D tracks of the observation points (``triangulation``),
 3. frame after frame from the reference: point clusters by rigidity (``clustering``),
    each segment's rigid motion (``motion_search``), the reference volume segmented by
-   the voxels that move consistently with each segment (``segmentation``),
+   the voxels that move consistently with each segment (``segmentation``); after the
+   last frame, the motions are refined against each segment's final own voxels,
 4. joints and the kinematic tree (``kinematics``).
 """
 
@@ -82,6 +83,8 @@ def run(scene: Scene, config: Config | None = None, progress: Progress | None = 
             clusters = clustering.update_clusters(clusters, tracks, k, config.clustering)
             state = segmentation.fold_frame(state, k, hulls[k], clusters.clusters, config.segmentation, config.motion,
                                             fractions[k] if fractions is not None else None)
+            if done == len(order):  # every frame's motion again, against the segments' final own voxels
+                state = segmentation.refine_history(state, config.segmentation, config.motion)
             history.append({"frame": k, **segmentation.counts(state), "seconds": time.perf_counter() - t0})
             progress("segmentation", done, len(order))
         seg = segmentation.relabel(segmentation.finish(state, F, config.segmentation))

@@ -358,6 +358,33 @@ def _follow_splits(state, clusters, config, motion_config) -> None:
     _update_masks(state, config)
 
 
+def refine_history(state: SegmentationState, config: SegmentationConfig,
+                   motion_config: MotionSearchConfig) -> SegmentationState:
+    """Refine every folded frame's motion against each segment's final own voxels, then the masks.
+
+    A frame folded early was searched on the hull near the points or on a region still
+    shared with a neighbour, and each later fold only adds its own frame: once all frames
+    have shrunk the segments to their own voxels, the motions ``refine_motions`` selects
+    (segments with fewer than 3 points at "auto") are refined against those voxels,
+    each started from itself. Called once, after the last fold.
+    """
+    if config.refine_motions == "never" or len(state.folded) < 2:
+        return state
+    changed = False
+    for seg in state.segments:  # a loop over segments and frames (~10 x ~10); voxels stay batched
+        own = _own_region(state, seg)
+        if own is None or own.shape[0] < config.min_region_voxels:
+            continue
+        for frame in state.folded[1:]:
+            motion, score = _refined(state, seg, frame, seg.motions[frame], own, config, motion_config)
+            if motion is not None:
+                _set_motion(state, seg, frame, motion, score)
+                changed = True
+    if changed:
+        _update_masks(state, config)
+    return state
+
+
 def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:
     """Motion of ``seg`` ref -> frame, started from its motion at the previously folded neighbour."""
     ref = state.reference_frame
@@ -366,21 +393,43 @@ def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:
     neighbour = frame - 1 if frame > ref else frame + 1
     init = seg.motions.get(neighbour, seg.motions[ref])
     region = _region(state, seg, config, motion_config)
-    pts = list(seg.points)
-    tr = state.tracks
-    ref_pts = tr.points[ref, pts] if pts else tr.points.new_zeros(0, 3)
-    cur_pts = tr.points[frame, pts] if pts else tr.points.new_zeros(0, 3)
+    ref_pts, cur_pts = _points(state, seg, frame)
     inits = [init] + ([seg.guesses[frame]] if frame in seg.guesses else [])
-    if not pts:
+    if not seg.points:
         inits += _neighbour_motions(state, seg, frame)
     motion, score = estimate_motion(ref_pts, cur_pts, region, target, state.grid,
                                     init=RigidMotion.stack(inits), config=motion_config, ref_hull=ref_hull)
-    present = int((~(torch.isnan(ref_pts).any(-1) | torch.isnan(cur_pts).any(-1))).sum()) if pts else 0
-    if config.refine_motions == "always" or (config.refine_motions == "auto" and present < 3):
-        own = _own_region(state, seg)
-        if own is not None and own.shape[0] >= config.min_region_voxels:
-            motion, score = refine_motion(own, target, state.grid, motion, config=motion_config,
-                                          ref_hull=ref_hull, ref_points=ref_pts, cur_points=cur_pts)
+    own = _own_region(state, seg)
+    if own is not None and own.shape[0] >= config.min_region_voxels:
+        refined, refined_score = _refined(state, seg, frame, motion, own, config, motion_config)
+        if refined is not None:
+            motion, score = refined, refined_score
+    _set_motion(state, seg, frame, motion, score)
+
+
+def _points(state, seg: Segment, frame: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The segment's points (P, 3) at the reference frame and at ``frame`` (NaN rows: missing)."""
+    pts, tr = list(seg.points), state.tracks
+    if not pts:
+        empty = tr.points.new_zeros(0, 3)
+        return empty, empty
+    return tr.points[state.reference_frame, pts], tr.points[frame, pts]
+
+
+def _refined(state, seg: Segment, frame: int, motion: RigidMotion, own: torch.Tensor, config, motion_config):
+    """``motion`` refined against the voxels ``own``, with its score; (None, None) where not refined
+    (``refine_motions``: "never", or "auto" with 3 or more points present in the frame)."""
+    ref_pts, cur_pts = _points(state, seg, frame)
+    present = int((~(torch.isnan(ref_pts).any(-1) | torch.isnan(cur_pts).any(-1))).sum())
+    if not (config.refine_motions == "always" or (config.refine_motions == "auto" and present < 3)):
+        return None, None
+    ref = state.reference_frame
+    return refine_motion(own, state.occupancy.get(frame, state.hulls[frame]), state.grid, motion,
+                         config=motion_config, ref_hull=state.occupancy.get(ref, state.ref_hull),
+                         ref_points=ref_pts, cur_points=cur_pts)
+
+
+def _set_motion(state, seg: Segment, frame: int, motion: RigidMotion, score) -> None:
     seg.motions[frame] = motion
     seg.scores[frame] = float(score)
     for strict in (False, True):  # the consistency rows of the old motion

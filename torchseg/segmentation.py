@@ -770,7 +770,6 @@ class CoverageFit:
                  segment: torch.Tensor, voxel: torch.Tensor, chunk_bytes: int = 256 * 2**20,
                  fixed: torch.Tensor | None = None):
         self.points, self.motions, self.grid = points, motions, grid
-        self.pairs = segment.shape[0]
         self.free = None if fixed is None else (~fixed).nonzero()[:, 0]
         self.cells = hulls[0].numel()
         T = hulls.shape[0]

@@ -537,16 +537,12 @@ def _update_masks(state, config) -> None:
     rows = _consistent_rows(state, config)  # (S, T, V)
     frames = state.folded[1:]
     core = _cores(state, config)  # (S, V) voxels each segment should keep
-    accepted = torch.ones(S, len(frames), dtype=torch.bool, device=rows.device)
+    core_count = core.sum(1)  # (S,)
+    frac = (rows & core[:, None]).sum(-1) / core_count.clamp_min(1)[:, None]  # (S, T) share of the core kept
+    accepted = ~((core_count[:, None] > 0) & (frac < config.min_core_consistency))  # (S, T)
     masks = []
     for s, seg in enumerate(state.segments):  # a loop over segments (S ~ 10); voxels stay batched
-        core_count = int(core[s].sum())
-        seg.skipped = set()
-        for t, frame in enumerate(frames):
-            frac = float((rows[s, t] & core[s]).sum()) / max(core_count, 1)
-            if core_count and frac < config.min_core_consistency:
-                seg.skipped.add(frame)
-                accepted[s, t] = False
+        seg.skipped = {frames[t] for t in (~accepted[s]).nonzero()[:, 0].tolist()}
         keep = (rows[s] | ~accepted[s, :, None]).all(0)
         masks.append(_connected_to(state, keep, core[s], config))
     state.masks = torch.stack(masks)

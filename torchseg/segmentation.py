@@ -518,10 +518,13 @@ def _lands_well_inside(state, motions: RigidMotion, frame: int, config) -> torch
     own = state.occupancy[state.reference_frame][idx[:, 0], idx[:, 1], idx[:, 2]].to(state.hull_points.dtype)
     points = state.hull_points
     target = OccupancyTarget.cached(state.occupancy[frame], state.grid.origin, state.grid.voxel_size, points.dtype)
-    # a loop over the segments' motions (K ~ 10); the voxels stay batched
-    rows = [target.sample(motions[k].apply(points)) >= config.strict_share * own
-            for k in range(motions.batch_shape[0])]
-    return torch.stack(rows) if rows else torch.zeros(0, own.shape[0], dtype=torch.bool, device=own.device)
+    K, V = motions.batch_shape[0], points.shape[0]
+    out = torch.zeros(K, V, dtype=torch.bool, device=own.device)
+    step = max(1, config.chunk_bytes // max(1, V * 16 * points.element_size()))  # moved points and samples
+    for k0 in range(0, K, step):  # all motions at once unless the budget says otherwise
+        moved = motions[k0:k0 + step].to(points.device, points.dtype).apply(points)  # (k, V, 3)
+        out[k0:k0 + step] = target.sample(moved.reshape(-1, 3)).reshape(-1, V) >= config.strict_share * own
+    return out
 
 
 def _update_masks(state, config) -> None:
@@ -967,11 +970,10 @@ def _place_points(state, motions: RigidMotion, config: SegmentationConfig) -> tu
     present = tracks.present[frames][:, free_t]  # (K, U)
     U = len(free)
     anchor = present.to(torch.int8).argmax(0)  # (U,) the first present frame
-    R = motions.R[:, frames].to(dev, P.dtype)  # (S, K, 3, 3)
-    t = motions.t[:, frames].to(dev, P.dtype)  # (S, K, 3)
-    columns = torch.arange(U, device=dev)
-    ref = (R[:, anchor].transpose(-1, -2) @ (P[anchor, columns] - t[:, anchor])[..., None])[..., 0]  # (S, U, 3)
-    moved = (R[:, :, None] @ ref[:, None, :, :, None])[..., 0] + t[:, :, None]  # (S, K, U, 3)
+    m = motions.to(dev, P.dtype)[:, frames]  # (S, K)
+    seen = P[anchor, torch.arange(U, device=dev)]  # (U, 3) each point where first seen
+    ref = m[:, anchor].inverse().apply(seen[:, None])  # (S, U, 1, 3): its reference position under each segment
+    moved = m[:, :, None].apply(ref[:, None])[..., 0, :]  # (S, K, U, 3)
     used = present & (torch.arange(len(frames), device=dev)[:, None] != anchor)  # (K, U)
     squared = torch.where(used, (moved - P.nan_to_num()).square().sum(-1), 0).sum(1)  # (S, U)
     rms = (squared / used.sum(0).clamp(min=1)).sqrt()

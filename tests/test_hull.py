@@ -11,6 +11,7 @@ from torchseg.grid import VoxelGrid
 from torchseg.hull import (
     OUTSIDE_IMAGE,
     HullConfig,
+    Views,
     _carve_coarse_to_fine,
     _Rig,
     carve,
@@ -219,6 +220,41 @@ def test_refinement_grows_with_the_surface():
         counts.append(refined)
     assert counts[1] < 0.25 * 48**3  # most of the volume is settled by whole cells
     assert counts[1] / counts[0] < 5.0  # 8x the voxels, ~4x the surface
+
+
+@pytest.mark.parametrize("lo,hi,factor", [((2, 1, 3), (9, 7, 8), 3), ((-4, 0, 5), (6, 40, 9), 2), ((0, 0, 0), (1, 1, 1), 4)])
+def test_views_carve_box_is_the_finer_hull_cropped(lo, hi, factor, ring_scene):
+    cams, sil = ring_scene
+    grid = VoxelGrid((-0.3, -0.25, -0.28), 0.05, (12, 10, 11))
+    views = Views(cams, sil, HullConfig(max_disagreeing_views=1))
+    box, occupancy = views.carve_box(1, grid, lo, hi, factor)
+    whole = carve(cams, sil[1], grid.subdivide(factor), HullConfig(max_disagreeing_views=1))
+    first = [min(max(x, 0), n - 1) for x, n in zip(lo, grid.shape)]  # clamped to the grid
+    last = [min(max(y, x + 1), n) for x, y, n in zip(first, hi, grid.shape)]
+    crop = tuple(slice(x * factor, y * factor) for x, y in zip(first, last))
+    assert box.voxel_size == pytest.approx(grid.voxel_size / factor)
+    assert occupancy.shape == box.shape == whole[crop].shape
+    assert torch.allclose(box.centres(), grid.subdivide(factor).centres()[crop], atol=1e-6)
+    assert torch.equal(occupancy, whole[crop])
+    if factor == 3:
+        assert 0 < int(occupancy.sum()) < occupancy.numel()  # the box cuts the blob's surface
+
+
+def test_views_bad_inputs(ring_scene):
+    cams, sil = ring_scene
+    with pytest.raises(ShapeError, match="silhouettes: expected shape \\(F, C, H, W\\)"):
+        Views(cams, sil[0])
+    with pytest.raises(ShapeError, match="silhouettes"):
+        Views(cams, sil.float())
+    with pytest.raises(ConfigError, match="config"):
+        Views(cams, sil, config={"voxel_size": 0.01})
+    views = Views(cams, sil)
+    assert views.frames == 3
+    grid = VoxelGrid((0, 0, 0), 0.1, (2, 2, 2))
+    with pytest.raises(ShapeError, match="frame: expected 0 <= frame < 3"):
+        views.carve_box(3, grid, (0, 0, 0), (1, 1, 1), 2)
+    with pytest.raises(ConfigError, match="factor"):
+        views.carve_box(0, grid, (0, 0, 0), (1, 1, 1), 0)
 
 
 def test_factor_one_is_dense():

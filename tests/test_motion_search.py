@@ -6,13 +6,16 @@ import torch
 
 from torchseg.errors import ConfigError, ShapeError
 from torchseg.grid import VoxelGrid
+from torchseg.hull import Views
 from torchseg.motion import RigidMotion, axis_angle_to_matrix, kabsch, motion_error, rotation_angle
 from torchseg.motion_search import (
     MotionSearchConfig,
     estimate_motion,
     refine_motion,
+    refine_subvoxel,
     region_near_points,
     robust_kabsch,
+    score_motion,
     so3_grid,
     track_motions,
 )
@@ -254,7 +257,8 @@ def arm_hand_fractions():
     return _carved("arm_hand", fractions=True)
 
 
-def _track(data, segment, count, region_kind, guesses=None):
+def _track(data, segment, count, region_kind, guesses=None, finer=False):
+    """Degrees (F-1,) and mm (F-1,) of the searched motions; finer: also on hulls carved finer (``views``)."""
     syn, grid, hulls = data
     truth = syn.truth
     s = truth.segment_names.index(segment)
@@ -267,7 +271,8 @@ def _track(data, segment, count, region_kind, guesses=None):
     else:
         hull_points = centres[occupied]
         region = hull_points[region_near_points(hull_points, points[0], MotionSearchConfig().region_radius)]
-    motions, _ = track_motions(points[0], points, region, hulls, grid, 0, guesses)
+    views = Views(syn.scene.cameras, syn.scene.silhouettes) if finer else None
+    motions, _ = track_motions(points[0], points, region, hulls, grid, 0, guesses, views=views)
     rot, trans = motion_error(motions, truth.motions[s], own.mean(0))
     return rot[1:] / DEG, trans[1:] * 1000
 
@@ -310,6 +315,20 @@ def test_preset_search_on_fractions(arm_hand_fractions, segment, count, region_k
     assert float(rot.max()) < max_deg and float(trans.max()) < 5.0
 
 
+# the grid's voxels limit the searches above; hulls carved 3x finer around the segment (``refine_subvoxel``)
+# take the presets' 1-2 point searches to a degree or two at 2 cm (measured on fractions, max / mean degrees:
+# upper arm 2 points 0.32 / 0.20 and 0.58 / 0.19 near them, 1 point 0.54 / 0.30 and 2.21 / 1.07; forearm 1.28 /
+# 0.46, 1.32 / 0.49, 2.10 / 0.99, 2.21 / 0.99; on the grid alone 1.24-4.81 at worst, 1.00-2.68 on average)
+@pytest.mark.parametrize("segment", ["upper_arm", "forearm"])
+@pytest.mark.parametrize("count,max_deg,mean_deg", [(2, 1.6, 0.7), (1, 2.7, 1.3)])
+@pytest.mark.parametrize("region_kind", ["segment", "near"])
+def test_preset_search_on_finer_hulls(arm_hand_fractions, segment, count, max_deg, mean_deg, region_kind):
+    rot, trans = _track(arm_hand_fractions, segment, count, region_kind, finer=True)
+    coarse, _ = _track(arm_hand_fractions, segment, count, region_kind)
+    assert float(rot.max()) < max_deg and float(rot.mean()) < mean_deg and float(trans.max()) < 3.0
+    assert float(rot.mean()) < 0.8 * float(coarse.mean())
+
+
 def _hand_without_points(data):
     syn = data[0]
     forearm = syn.truth.motions[syn.truth.segment_names.index("forearm")]
@@ -327,20 +346,23 @@ def test_preset_hand_without_points(arm_hand, arm_hand_fractions):
 
 
 @pytest.mark.slow
-def test_preset_searches_at_full_size():
-    # 1 cm voxels, fractions, the region tracked over the frames (``track_region``). Measured max / mean
-    # degrees: 2 points 0.52 / 0.28 and 0.71 / 0.34 with the segment, 0.98 / 0.45 and 1.20 / 0.48 near the
-    # points; 1 point 0.50 / 0.30 and 1.00 / 0.72 with the segment, 1.42 / 0.95 and 1.15 / 0.81 near it
-    # (untracked: 1.16, 1.54, 2.38, 1.21 near); the hand without points 3.0 / 1.7
-    data = _carved("arm_hand", size="full", fractions=True)
-    bounds = {("upper_arm", 2, "segment"): 1.0, ("forearm", 2, "segment"): 1.0, ("upper_arm", 2, "near"): 1.0,
-              ("forearm", 2, "near"): 1.4, ("upper_arm", 1, "segment"): 1.0, ("forearm", 1, "segment"): 1.1,
-              ("upper_arm", 1, "near"): 1.6, ("forearm", 1, "near"): 1.3}
-    for (segment, count, region_kind), bound in bounds.items():
-        rot, trans = _track(data, segment, count, region_kind)
-        assert float(rot.max()) < bound and float(rot.mean()) < 1.0 and float(trans.max()) < 5.0, (segment, count)
-    rot, trans = _hand_without_points(data)
-    assert float(rot.max()) < 4.0 and float(rot.mean()) < 2.5 and float(trans.max()) < 5.0
+@pytest.mark.parametrize("preset", ["arm", "arm_hand"])
+def test_preset_searches_at_full_size(preset):
+    # the presets as generated: 1 cm voxels, fractions, the region tracked over the frames, then every frame
+    # refined on hulls carved 3x finer around the region. Measured max / mean degrees on arm_hand (arm): 2 points
+    # 0.14 / 0.07 and 0.36 / 0.20 (0.30 / 0.12) with the segment, 0.26 / 0.11 and 0.41 / 0.26 (0.31 / 0.13) near
+    # the points; 1 point 0.25 / 0.11 and 0.78 / 0.45 (0.44 / 0.26), 0.60 / 0.31 and 0.73 / 0.49 (0.51 / 0.24);
+    # at most 0.81 mm. On the grid alone: 0.52-1.00 at worst with the segment, 0.98-1.42 near the points.
+    data = _carved(preset, size="full", fractions=True)
+    for segment in ("upper_arm", "forearm"):
+        for count in (2, 1):
+            for region_kind in ("segment", "near"):
+                rot, trans = _track(data, segment, count, region_kind, finer=True)
+                assert float(rot.max()) < 1.0 and float(rot.mean()) < 0.6, (segment, count, region_kind)
+                assert float(trans.max()) < 2.0, (segment, count, region_kind)
+    if preset == "arm_hand":
+        rot, trans = _hand_without_points(data)  # measured 3.0 / 1.7 degrees, 2.2 mm
+        assert float(rot.max()) < 4.0 and float(rot.mean()) < 2.5 and float(trans.max()) < 5.0
 
 
 def test_tracked_region_sheds_the_neighbour(monkeypatch):
@@ -405,6 +427,70 @@ def test_bad_inputs_raise(toy):
         track_motions(points[0], points, region, hulls, TOY_GRID, guesses=RigidMotion.identity(2))
 
 
+@pytest.fixture(scope="module")
+def arm_views():
+    syn, grid, hulls = _carved("arm", fractions=True)
+    return syn, grid, hulls, Views(syn.scene.cameras, syn.scene.silhouettes)
+
+
+def test_refine_subvoxel_turns_only_the_frames_it_should(arm_views):
+    syn, grid, hulls, views = arm_views
+    truth = syn.truth
+    own = grid.centres()[(truth.labels(grid) == 2) & (hulls[0] >= 0.5)]  # the forearm
+    start = truth.motions[1]
+    # 2 degrees off the truth about the forearm's first point in every frame
+    pts = truth.points3d[:, (truth.point_segment == 1).nonzero().squeeze(1)]  # (F, 4, 3)
+    off = axis_angle_to_matrix(torch.tensor([0.0, 2 * DEG, 0.0]))
+    pivot = pts[:, 0]
+    perturbed = RigidMotion(off @ start.R, (off @ (start.t - pivot)[..., None]).squeeze(-1) + pivot)
+    points = pts[:, :1].clone()
+    points[3] = float("nan")  # no point in frame 3: kept
+    refined = refine_subvoxel(own, perturbed, views, grid, 0, MotionSearchConfig(), points[0], points)
+    err_before, _ = motion_error(perturbed, start, own.mean(0))
+    err, trans = motion_error(refined, start, own.mean(0))
+    moved = [k for k in range(1, len(err)) if k != 3]
+    assert float(err_before[moved].min()) > 1.9 * DEG
+    # measured at 2 cm with one point: 0.45-1.27 degrees, 0.7 on average
+    assert float(err[moved].max()) < 1.5 * DEG and float(err[moved].mean()) < 0.9 * DEG
+    assert float(trans[moved].max()) < 0.003
+    assert torch.equal(refined.R[3], perturbed.R[3]) and torch.equal(refined.R[0], perturbed.R[0])
+    # the point stays where it is seen
+    moved_point = refined.apply(points[0].expand(len(err), 1, 3))[:, 0]
+    assert float((moved_point[moved] - points[moved, 0]).norm(dim=-1).max()) < 1e-5
+    # 3 points present or none given: nothing to refine; factor 1: off
+    same = refine_subvoxel(own, perturbed, views, grid, 0, MotionSearchConfig(), pts[0, :3], pts[:, :3])
+    assert torch.equal(same.R, perturbed.R)
+    assert torch.equal(refine_subvoxel(own, perturbed, views, grid).R, perturbed.R)
+    off1 = refine_subvoxel(own, perturbed, views, grid, 0, MotionSearchConfig(subvoxel_factor=1), points[0], points)
+    assert torch.equal(off1.R, perturbed.R)
+    # only the frames asked for
+    some = refine_subvoxel(own, perturbed, views, grid, 0, MotionSearchConfig(), points[0], points, frames=[2])
+    assert not torch.equal(some.R[2], perturbed.R[2]) and torch.equal(some.R[5], perturbed.R[5])
+    assert torch.allclose(some.R[2], refined.R[2])
+    # the score of the result as estimate_motion scores it
+    assert 0.9 < score_motion(own, hulls[2], grid, refined[2], ref_hull=hulls[0]) <= 1.0
+
+
+def test_refine_subvoxel_bad_inputs(arm_views):
+    syn, grid, hulls, views = arm_views
+    region = grid.centres()[hulls[0] >= 0.5]
+    motions = syn.truth.motions[1]
+    with pytest.raises(ShapeError, match="views: expected a torchseg.hull.Views"):
+        refine_subvoxel(region, motions, (syn.scene.cameras, syn.scene.silhouettes), grid)
+    with pytest.raises(ShapeError, match="views: expected the silhouettes of 5 frames like motions, got 11"):
+        refine_subvoxel(region, motions[:5], views, grid)
+    with pytest.raises(ShapeError, match=r"motions: expected a RigidMotion of batch shape \(F,\)"):
+        refine_subvoxel(region, motions[0], views, grid)
+    with pytest.raises(ShapeError, match="region"):
+        refine_subvoxel(region[:, :2], motions, views, grid)
+    with pytest.raises(ShapeError, match="points"):
+        refine_subvoxel(region, motions, views, grid, 0, MotionSearchConfig(), region[:1], region[:2, None])
+    points = syn.truth.points3d[:, :1]
+    with pytest.raises(ShapeError, match="views: expected a torchseg.hull.Views of 11 frames like points, got 3"):
+        track_motions(points[0], points, region, hulls, grid,
+                      views=Views(syn.scene.cameras, syn.scene.silhouettes[:3]))
+
+
 def test_config_validation():
     with pytest.raises(ConfigError, match=r"motion.score_mode: expected one of \['nearest', 'trilinear'\]"):
         MotionSearchConfig(score_mode="linear")
@@ -418,6 +504,12 @@ def test_config_validation():
         MotionSearchConfig(shell_voxels=-1)
     with pytest.raises(ConfigError, match="motion.track_region: expected true or false"):
         MotionSearchConfig(track_region="yes")
+    for bad in (0, 1.5, True):
+        with pytest.raises(ConfigError, match="motion.subvoxel_factor: expected an integer >= 1"):
+            MotionSearchConfig(subvoxel_factor=bad)
+    for bad in (0, float("nan"), -1):
+        with pytest.raises(ConfigError, match="motion.subvoxel_margin: expected a positive number"):
+            MotionSearchConfig(subvoxel_margin=bad)
 
 
 def test_empty_region_scores_zero(toy):

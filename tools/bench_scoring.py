@@ -105,7 +105,7 @@ def bench_scoring(sizes, use_compile: bool) -> None:
 
 
 def bench_searches(backends) -> None:
-    from torchseg.hull import HullConfig, carve, scene_grid
+    from torchseg.hull import HullConfig, Views, carve, scene_grid
     from torchseg.motion_search import MotionSearchConfig, region_near_points
     from torchseg.synthetic import make_scene
 
@@ -120,6 +120,7 @@ def bench_searches(backends) -> None:
         labels = truth.labels(grid)
         centres = grid.centres()
         ref_hull = hulls[scene.reference_frame]
+        views = Views(scene.cameras, scene.silhouettes)
         F = scene.frames
         cases = []
         for s, name in enumerate(truth.segment_names):
@@ -128,10 +129,12 @@ def bench_searches(backends) -> None:
             points = truth.points3d[:, ids]
             if len(ids) >= 2:
                 cases.append((name, "2 points, axis search", region, points[:, :2], "estimate"))
+                cases.append((name, "2 points, sub-voxel refine (3x)", region, points[:, :2], "subvoxel"))
             if len(ids) >= 1:
                 near = centres[ref_hull][region_near_points(centres[ref_hull], points[0, :1], 0.1)]
                 cases.append((name, "1 point, near region", near, points[:, :1], "estimate"))
                 cases.append((name, "1 point, refine on segment", region, points[:, :1], "refine"))
+                cases.append((name, "1 point, sub-voxel refine (3x)", region, points[:, :1], "subvoxel"))
             if preset == "arm_hand" and name == "hand":
                 cases.append((name, "0 points, 6-DoF search", region, points[:, :0], "estimate"))
                 cases.append((name, "0 points, 6-DoF refine", region, points[:, :0], "refine"))
@@ -140,16 +143,21 @@ def bench_searches(backends) -> None:
             cells = []
             for backend in backends:
                 config = MotionSearchConfig(backend=backend)
-                run = partial(_search_frames, kind, truth.motions[s], points, region, hulls, grid, config, ref_hull)
+                run = partial(_search_frames, kind, truth.motions[s], points, region, hulls, grid, config, ref_hull,
+                              views)
                 cells.append(timed(run, 1) / (F - 1) * 1000)
             print(f"  {preset:<9} {name:<10} {label:<30} {region.shape[0]:>5} "
                   + " ".join(f"{c:>10.1f}" for c in cells))
 
 
-def _search_frames(kind, motions, points, region, hulls, grid, config, ref_hull) -> None:
-    """Frames 1..F-1: searched from the true previous motion, or refined from the true motion."""
-    from torchseg.motion_search import estimate_motion, refine_motion
+def _search_frames(kind, motions, points, region, hulls, grid, config, ref_hull, views) -> None:
+    """Frames 1..F-1: searched from the true previous motion, or refined from the true motion (on the grid, or
+    on hulls carved finer around the region: the carving included)."""
+    from torchseg.motion_search import estimate_motion, refine_motion, refine_subvoxel
 
+    if kind == "subvoxel":
+        refine_subvoxel(region, motions, views, grid, 0, config, points[0], points)
+        return
     for k in range(1, hulls.shape[0]):
         if kind == "estimate":
             estimate_motion(points[0], points[k], region, hulls[k], grid, motions[k - 1], config, ref_hull)

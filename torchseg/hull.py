@@ -85,6 +85,46 @@ class HullConfig:
             raise ConfigError(f"hull.chunk_bytes: expected an integer >= 65536, got {self.chunk_bytes!r}")
 
 
+@dataclass(frozen=True)
+class Views:
+    """Every frame's silhouettes with their cameras, to carve a hull finer than the grid where a search needs it.
+
+    cameras: C cameras; silhouettes (F, C, H, W) bool; config: the carving rule (``HullConfig``).
+    """
+
+    cameras: Cameras
+    silhouettes: torch.Tensor
+    config: HullConfig = HullConfig()
+
+    def __post_init__(self):
+        if not isinstance(self.silhouettes, torch.Tensor) or self.silhouettes.dim() != 4:
+            got = tuple(self.silhouettes.shape) if isinstance(self.silhouettes, torch.Tensor) else type(
+                self.silhouettes).__name__
+            raise ShapeError(f"silhouettes: expected shape (F, C, H, W), got {got}")
+        _check_silhouettes(self.cameras, self.silhouettes)
+        if not isinstance(self.config, HullConfig):
+            raise ConfigError(f"config: expected a HullConfig, got {type(self.config).__name__}")
+
+    @property
+    def frames(self) -> int:
+        return int(self.silhouettes.shape[0])
+
+    def carve_box(self, frame: int, grid: VoxelGrid, lo, hi, factor: int) -> tuple[VoxelGrid, torch.Tensor]:
+        """The hull of ``frame`` on ``grid.subdivide(factor)`` over the grid voxels [lo, hi) (3 ints each, clamped
+        to the grid): the box's fine grid and its occupancy (X', Y', Z') bool, equal to ``carve`` on the whole
+        subdivided grid cropped to the box."""
+        if not 0 <= frame < self.frames:
+            raise ShapeError(f"frame: expected 0 <= frame < {self.frames}, got {frame}")
+        if not isinstance(factor, int) or isinstance(factor, bool) or factor < 1:
+            raise ConfigError(f"factor: expected an integer >= 1, got {factor!r}")
+        lo = [min(max(int(a), 0), n - 1) for a, n in zip(lo, grid.shape)]
+        hi = [min(max(int(b), a + 1), n) for a, b, n in zip(lo, hi, grid.shape)]
+        fine = grid.subdivide(factor)
+        box = VoxelGrid(tuple(o + fine.voxel_size * a * factor for o, a in zip(fine.origin, lo)), fine.voxel_size,
+                        tuple((b - a) * factor for a, b in zip(lo, hi)))
+        return box, carve(self.cameras, self.silhouettes[frame], box, self.config)
+
+
 # public API ----------------------------------------------------------------------------
 
 

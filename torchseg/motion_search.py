@@ -37,6 +37,7 @@ import torch.nn.functional as F
 
 from .errors import ConfigError, ShapeError, check_finite, check_shape
 from .grid import VoxelGrid
+from .hull import Views
 from .motion import RigidMotion, axis_angle_to_matrix, kabsch
 from .scoring import BACKENDS, DEFAULT_BLOCK_EVALUATIONS, DEFAULT_CHUNK_BYTES, MODES, OccupancyTarget
 
@@ -106,6 +107,13 @@ class MotionSearchConfig:
     track_region: bool = True
     """``track_motions``: keep the region voxels each frame's motion moves inside its hull, and refine every frame
     against what is left (the region tracking of the paper, in one cluster's search)."""
+    subvoxel_factor: int = 3
+    """Given the cameras and silhouettes (``views``), every frame's motion of a cluster with 1 or 2 points is
+    refined last against that frame's hull carved this many times finer than the grid around the moved region,
+    and the region's voxels split as finely (at the grid's voxels alone a limb a few voxels across is placed to about
+    a degree); 1: off."""
+    subvoxel_margin: float = 2.0
+    """Voxels (of the grid) of finer hull carved around the moved region for that refinement."""
 
     def __post_init__(self):
         for name in ("score_mode", "fine_mode"):
@@ -130,6 +138,12 @@ class MotionSearchConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"motion.{name}: expected an integer >= 1, got {value!r}")
+        if not isinstance(self.subvoxel_factor, int) or isinstance(self.subvoxel_factor, bool) or \
+                self.subvoxel_factor < 1:
+            raise ConfigError(f"motion.subvoxel_factor: expected an integer >= 1, got {self.subvoxel_factor!r}")
+        if not (isinstance(self.subvoxel_margin, (int, float)) and self.subvoxel_margin > 0
+                and math.isfinite(self.subvoxel_margin)):
+            raise ConfigError(f"motion.subvoxel_margin: expected a positive number, got {self.subvoxel_margin!r}")
         if not isinstance(self.track_region, bool):
             raise ConfigError(f"motion.track_region: expected true or false, got {self.track_region!r}")
         if not isinstance(self.shell_voxels, int) or isinstance(self.shell_voxels, bool) or self.shell_voxels < 0:
@@ -204,16 +218,35 @@ def refine_motion(
     scorer = _Scorer.build(region, target, grid, config, weights, ref_hull)
     start = scorer.best_of(_check_init(init, scorer))
     ref, cur = _present_points(ref_points, cur_points, scorer)
-    if ref.shape[0] >= 3:
-        motion = start
-    elif ref.shape[0] == 2:
-        motion = search_axis(ref, cur, scorer, start, config, coarse=False)
-    elif ref.shape[0] == 1:
-        motion = search_point(ref[0], cur[0], scorer, start, config, coarse=False)
-    else:
-        motion = _stencil_free(scorer, start, math.radians(config.refine_rotation_step_deg),
-                               config.refine_translation_step * grid.voxel_size, config)
+    motion = _refine(scorer, start, ref, cur, config)
     return motion, scorer.score_one(motion)
+
+
+def score_motion(
+    region: torch.Tensor,
+    target: torch.Tensor,
+    grid: VoxelGrid,
+    motion: RigidMotion,
+    config: MotionSearchConfig = MotionSearchConfig(),
+    ref_hull: torch.Tensor | None = None,
+) -> float:
+    """The ``config.score_mode`` score of one motion () as ``estimate_motion`` scores it: region (V, 3) and, given
+    ref_hull (X, Y, Z), its empty shell, against the frame-k hull ``target`` (X, Y, Z) on ``grid``."""
+    scorer = _Scorer.build(region, target, grid, config, ref_hull=ref_hull)
+    return scorer.score_one(_check_init(motion, scorer)[0])
+
+
+def _refine(scorer: _Scorer, start: RigidMotion, ref: torch.Tensor, cur: torch.Tensor,
+            config: MotionSearchConfig) -> RigidMotion:
+    """The local refinement of ``refine_motion`` for the present points ref, cur (P, 3)."""
+    if ref.shape[0] >= 3:
+        return start
+    if ref.shape[0] == 2:
+        return search_axis(ref, cur, scorer, start, config, coarse=False)
+    if ref.shape[0] == 1:
+        return search_point(ref[0], cur[0], scorer, start, config, coarse=False)
+    return _stencil_free(scorer, start, math.radians(config.refine_rotation_step_deg),
+                         config.refine_translation_step * scorer.voxel_size, config)
 
 
 def _present_points(ref_points, cur_points, scorer) -> tuple[torch.Tensor, torch.Tensor]:
@@ -294,6 +327,7 @@ def track_motions(
     reference_frame: int = 0,
     guesses: RigidMotion | None = None,
     config: MotionSearchConfig = MotionSearchConfig(),
+    views: Views | None = None,
 ) -> tuple[RigidMotion, torch.Tensor]:
     """Motions frame_k_from_ref (F,) of one cluster over all frames, and their scores (F,).
 
@@ -311,6 +345,10 @@ def track_motions(
     points sheds the neighbouring segments' voxels as they move away; then every frame's
     motion is refined against the final region, and the scores are those against it.
     Without points the region alone carries the motion and is kept whole.
+
+    views (the cameras and the F frames' silhouettes), optional: then, with 1 or 2 points,
+    every frame's motion is refined last against its hull carved
+    ``config.subvoxel_factor`` times finer (``refine_subvoxel``) around the final region.
     """
     check_shape("points", points, ("F", "P", 3))
     check_shape("ref_points", ref_points, (points.shape[1], 3))
@@ -321,6 +359,9 @@ def track_motions(
         raise ShapeError(f"targets: expected {F} frames like points, got {tuple(targets.shape)}")
     if not 0 <= reference_frame < F:
         raise ShapeError(f"reference_frame: expected 0 <= reference_frame < {F}, got {reference_frame}")
+    if views is not None and (not isinstance(views, Views) or views.frames != F):
+        got = f"{views.frames} frames" if isinstance(views, Views) else type(views).__name__
+        raise ShapeError(f"views: expected a torchseg.hull.Views of {F} frames like points, got {got}")
     if guesses is not None and tuple(guesses.batch_shape) != (F,):
         raise ShapeError(f"guesses: expected a RigidMotion of batch shape ({F},), got {tuple(guesses.batch_shape)}")
     dtype = region.dtype if region.is_floating_point() else torch.float32
@@ -357,9 +398,121 @@ def track_motions(
             if k != reference_frame:
                 motions[k], scores[k] = refine_motion(region[keep], targets[k], grid, motions[k], config,
                                                       ref_hull=ref_hull, ref_points=ref_points, cur_points=points[k])
+    motions = RigidMotion.stack(motions)
+    if views is not None and config.subvoxel_factor > 1 and 1 <= ref_points.shape[0] <= 2:
+        motions = refine_subvoxel(region[keep], motions, views, grid, reference_frame, config, ref_points, points)
+        motions = motions.to(device=targets.device, dtype=dtype)
+        for k in range(F):
+            if k != reference_frame:
+                scores[k] = _Scorer.build(region[keep], targets[k], grid, config, ref_hull=ref_hull).score_one(
+                    motions[k])
     scores[reference_frame] = _Scorer.build(region[keep], ref_hull, grid, config, ref_hull=ref_hull).score_one(
         motions[reference_frame])
-    return RigidMotion.stack(motions), scores
+    return motions, scores
+
+
+def refine_subvoxel(
+    region: torch.Tensor,
+    motions: RigidMotion,
+    views: Views,
+    grid: VoxelGrid,
+    reference_frame: int = 0,
+    config: MotionSearchConfig = MotionSearchConfig(),
+    ref_points: torch.Tensor | None = None,
+    points: torch.Tensor | None = None,
+    frames=None,
+) -> RigidMotion:
+    """Every frame's motion refined against that frame's hull carved ``config.subvoxel_factor`` times finer.
+
+    region (V, 3) reference-frame voxel centres of a segment on ``grid``; motions (F,) frame_k_from_ref; views:
+    the cameras and the F frames' silhouettes; ref_points (P, 3) and points (F, P, 3) the cluster's points (NaN:
+    missing), or None; frames: those to refine (default: all but the reference). The region voxels near the hull's
+    surface are split into factor^3 sub-voxels and those inside the reference frame's finer hull kept (deeper
+    voxels keep their centre), with their empty shell, as ``estimate_motion`` scores a band. Each frame's hull
+    is carved as finely in a box around the band moved by its motion (``subvoxel_margin`` voxels more on every
+    side; carved again around the result if it left the box) and the motion refined locally as
+    ``refine_motion`` refines it: 2 points present the angle about their axis, 1 the rotations about it. A
+    frame with 3 or more points present is fixed by them, one with none is kept (on the thin hand of
+    ``arm_hand`` the 6-DoF refinement of the volume alone came out worse, 3.0 -> 3.9 degrees). Returns the
+    motions (F,).
+    """
+    if not isinstance(views, Views):
+        raise ShapeError(f"views: expected a torchseg.hull.Views, got {type(views).__name__}")
+    if not isinstance(motions, RigidMotion) or motions.R.ndim != 3:
+        raise ShapeError("motions: expected a RigidMotion of batch shape (F,)")
+    F_ = motions.batch_shape[0]
+    if views.frames != F_:
+        raise ShapeError(f"views: expected the silhouettes of {F_} frames like motions, got {views.frames}")
+    if not 0 <= reference_frame < F_:
+        raise ShapeError(f"reference_frame: expected 0 <= reference_frame < {F_}, got {reference_frame}")
+    check_shape("region", region, ("V", 3))
+    if points is not None:
+        check_shape("points", points, (F_, "P", 3))
+    factor = config.subvoxel_factor
+    if factor == 1 or region.shape[0] == 0:
+        return motions
+    device = views.silhouettes.device
+    dtype = region.dtype if region.is_floating_point() else torch.float32
+    region = region.to(device=device, dtype=dtype)
+    check_finite("region", region)
+    band = _subvoxel_band(region, views, grid, reference_frame, factor, config)
+    if band is None:
+        return motions
+    moved = motions.to(device=device, dtype=dtype)
+    out = [moved[i] for i in range(F_)]
+    for k in range(F_) if frames is None else frames:
+        if k == reference_frame:
+            continue
+        if ref_points is None or points is None:
+            break
+        present = ~(torch.isnan(ref_points).any(-1) | torch.isnan(points[k].to(ref_points.device)).any(-1))
+        if not 1 <= int(present.sum()) <= 2:
+            continue
+        motion = out[k]
+        for _ in range(2):  # once more around the result if it moved the band out of the box
+            box, occupancy = views.carve_box(k, grid, *_box_around(motion.apply(band[0]), grid,
+                                                                   config.subvoxel_margin), factor)
+            scorer = _Scorer(band[0], occupancy.to(dtype), box, config, None, None, band=band)
+            ref, cur = _present_points(ref_points, points[k], scorer)
+            motion = _refine(scorer, motion, ref, cur, config)
+            index = box.world_to_index(motion.apply(band[0]))
+            size = torch.tensor(box.shape, device=device, dtype=dtype)
+            if bool(((index >= factor) & (index <= size - 1 - factor)).all()):
+                break
+        out[k] = motion
+    return RigidMotion.stack(out)
+
+
+def _subvoxel_band(region, views: Views, grid: VoxelGrid, reference_frame: int, factor: int, config):
+    """The band of ``refine_subvoxel`` on the reference frame's finer hull: (points, weights, values) or None."""
+    index = grid.world_to_index(region)
+    box, occupancy = views.carve_box(reference_frame, grid, torch.floor(index.min(0).values).long() - 2,
+                                     torch.ceil(index.max(0).values).long() + 3, factor)
+    # deep inside: every fine voxel within one grid voxel is occupied, so a local move leaves the point inside
+    empty = (~occupancy).to(region.dtype)[None, None]
+    deep = F.max_pool3d(empty, 2 * factor + 1, 1, factor)[0, 0] == 0
+    size = torch.tensor(box.shape, device=region.device)
+
+    def at(volume, p):
+        i = torch.minimum(torch.round(box.world_to_index(p)).long().clamp_min(0), size - 1)
+        return volume[i.unbind(-1)]
+
+    interior = at(deep, region)
+    o = ((torch.arange(factor, device=region.device, dtype=region.dtype) + 0.5) / factor - 0.5) * grid.voxel_size
+    offsets = torch.stack(torch.meshgrid(o, o, o, indexing="ij"), -1).reshape(-1, 3)  # (factor^3, 3)
+    split = (region[~interior][:, None] + offsets).reshape(-1, 3)
+    split = split[at(occupancy, split)]
+    points = torch.cat([region[interior], split])
+    if points.shape[0] == 0:
+        return None
+    return _band(points, box, occupancy, config, None)
+
+
+def _box_around(points: torch.Tensor, grid: VoxelGrid, margin: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Grid voxel bounds [lo, hi) (3,) of the points (n, 3) grown by ``margin`` voxels."""
+    index = grid.world_to_index(points)
+    return (torch.floor(index.min(0).values - margin).long(),
+            torch.ceil(index.max(0).values + margin).long() + 1)
 
 
 # solvers -------------------------------------------------------------------------------
@@ -530,10 +683,11 @@ class _Scorer:
     is scored as given against the reference fractions.
     """
 
-    def __init__(self, region, target, grid: VoxelGrid, config: MotionSearchConfig, weights, ref_hull):
+    def __init__(self, region, target, grid: VoxelGrid, config: MotionSearchConfig, weights, ref_hull, band=None):
         self.config = config
         dtype = region.dtype
-        points, weights, values = _band(region, grid, ref_hull, config, weights)
+        # band: (points, weights, values) prepared by the caller (the sub-voxel refinement's, on another grid)
+        points, weights, values = _band(region, grid, ref_hull, config, weights) if band is None else band
         coarse = OccupancyTarget.cached(target, grid.origin, grid.voxel_size, dtype=dtype)
         self.full = coarse.region(points, weights, values)
         V = points.shape[0]

@@ -84,7 +84,8 @@ def run(scene: Scene, config: Config | None = None, progress: Progress | None = 
             state = segmentation.fold_frame(state, k, hulls[k], clusters.clusters, config.segmentation, config.motion,
                                             fractions[k] if fractions is not None else None)
             if done == len(order):  # every frame's motion again, against the segments' final own voxels
-                state = segmentation.refine_history(state, config.segmentation, config.motion)
+                views = hull.Views(scene.cameras, scene.silhouettes, config.hull)  # for finer hulls near segments
+                state = segmentation.refine_history(state, config.segmentation, config.motion, views)
             history.append({"frame": k, **segmentation.counts(state), "seconds": time.perf_counter() - t0})
             progress("segmentation", done, len(order))
         seg = segmentation.relabel(segmentation.finish(state, F, config.segmentation))

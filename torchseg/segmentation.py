@@ -31,9 +31,11 @@ import torch
 
 from .errors import ConfigError
 from .grid import VoxelGrid
+from .hull import Views
 from .labelling import connected_components
 from .motion import RigidMotion
-from .motion_search import MotionSearchConfig, estimate_motion, refine_motion, region_near_points
+from .motion_search import (MotionSearchConfig, estimate_motion, refine_motion, refine_subvoxel,
+                            region_near_points, score_motion)
 from .scoring import OccupancyTarget
 from .triangulation import Tracks
 
@@ -359,14 +361,17 @@ def _follow_splits(state, clusters, config, motion_config) -> None:
 
 
 def refine_history(state: SegmentationState, config: SegmentationConfig,
-                   motion_config: MotionSearchConfig) -> SegmentationState:
+                   motion_config: MotionSearchConfig, views: Views | None = None) -> SegmentationState:
     """Refine every folded frame's motion against each segment's final own voxels, then the masks.
 
     A frame folded early was searched on the hull near the points or on a region still
     shared with a neighbour, and each later fold only adds its own frame: once all frames
     have shrunk the segments to their own voxels, the motions ``refine_motions`` selects
     (segments with fewer than 3 points at "auto") are refined against those voxels,
-    each started from itself. Called once, after the last fold.
+    each started from itself. With ``views`` (the cameras and every frame's silhouettes)
+    the frames with 1 or 2 points are then refined against hulls carved
+    ``motion.subvoxel_factor`` times finer around the segment (``refine_subvoxel``).
+    Called once, after the last fold.
     """
     if config.refine_motions == "never" or len(state.folded) < 2:
         return state
@@ -380,6 +385,8 @@ def refine_history(state: SegmentationState, config: SegmentationConfig,
             if motion is not None:
                 _set_motion(state, seg, frame, motion, score)
                 changed = True
+        if views is not None and motion_config.subvoxel_factor > 1 and seg.points:
+            changed |= _refine_subvoxel(state, seg, own, views, config, motion_config)
     if changed:
         _update_masks(state, config)
     return state
@@ -407,6 +414,33 @@ def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:
     _set_motion(state, seg, frame, motion, score)
 
 
+def _refine_subvoxel(state, seg: Segment, own: torch.Tensor, views: Views, config, motion_config) -> bool:
+    """``refine_subvoxel`` of the segment's folded frames that ``refine_motions`` selects; whether any moved."""
+    ref = state.reference_frame
+    frames = [f for f in state.folded[1:] if _refined_here(state, seg, f, config)]
+    if not frames:
+        return False
+    F = state.tracks.points.shape[0]
+    known = seg.motions[ref]
+    motions = RigidMotion.stack([seg.motions.get(f, known) for f in range(F)])
+    points = state.tracks.points[:, list(seg.points)]
+    refined = refine_subvoxel(own, motions, views, state.grid, ref, motion_config, points[ref], points, frames)
+    refined = refined.to(device=known.device, dtype=known.dtype)
+    target_of = {f: state.occupancy.get(f, state.hulls[f]) for f in frames}
+    ref_hull = state.occupancy.get(ref, state.ref_hull)
+    for f in frames:
+        _set_motion(state, seg, f, refined[f],
+                    score_motion(own, target_of[f], state.grid, refined[f], motion_config, ref_hull))
+    return True
+
+
+def _refined_here(state, seg: Segment, frame: int, config) -> bool:
+    """Whether ``refine_motions`` refines the segment's motion at ``frame`` (by its points present there)."""
+    ref_pts, cur_pts = _points(state, seg, frame)
+    present = int((~(torch.isnan(ref_pts).any(-1) | torch.isnan(cur_pts).any(-1))).sum())
+    return config.refine_motions == "always" or (config.refine_motions == "auto" and present < 3)
+
+
 def _points(state, seg: Segment, frame: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The segment's points (P, 3) at the reference frame and at ``frame`` (NaN rows: missing)."""
     pts, tr = list(seg.points), state.tracks
@@ -419,10 +453,9 @@ def _points(state, seg: Segment, frame: int) -> tuple[torch.Tensor, torch.Tensor
 def _refined(state, seg: Segment, frame: int, motion: RigidMotion, own: torch.Tensor, config, motion_config):
     """``motion`` refined against the voxels ``own``, with its score; (None, None) where not refined
     (``refine_motions``: "never", or "auto" with 3 or more points present in the frame)."""
-    ref_pts, cur_pts = _points(state, seg, frame)
-    present = int((~(torch.isnan(ref_pts).any(-1) | torch.isnan(cur_pts).any(-1))).sum())
-    if not (config.refine_motions == "always" or (config.refine_motions == "auto" and present < 3)):
+    if not _refined_here(state, seg, frame, config):
         return None, None
+    ref_pts, cur_pts = _points(state, seg, frame)
     ref = state.reference_frame
     return refine_motion(own, state.occupancy.get(frame, state.hulls[frame]), state.grid, motion,
                          config=motion_config, ref_hull=state.occupancy.get(ref, state.ref_hull),

@@ -58,9 +58,10 @@ def test_arm_outputs_are_consistent(arm):
 
 
 # measured at 2 cm: arm_hand 0.944 (the hand, one point, 40 voxels, limits it), chain 0.948; the aim is
-# 0.92. The hand's motion, refined against its own voxels once all frames are folded: 5.1 degrees at
-# worst (10.4 without that last pass); the other segments have 3+ points
-@pytest.mark.parametrize("preset, minimum, max_deg", [("arm_hand", 0.93, 7.0), ("chain", 0.93, 0.5)])
+# 0.92. The hand's motion, refined against its own voxels once all frames are folded, then on hulls carved
+# 3x finer: 4.2 degrees at worst (5.1 on the grid alone, 10.4 without that last pass); the other segments
+# have 3+ points
+@pytest.mark.parametrize("preset, minimum, max_deg", [("arm_hand", 0.93, 5.0), ("chain", 0.93, 0.5)])
 def test_presets_reach_their_iou(preset, minimum, max_deg):
     syn, result, acc = _run(preset)
     assert acc["mean_iou"] >= minimum, acc

@@ -255,3 +255,41 @@ def test_refine_history_refines_every_frame_against_the_final_voxels():
         m = state.segments[1].motions[f]
         assert float(rotation_angle(m.R)) < 0.5 * torch.pi / 180
         assert float((m.apply(p[None])[0] - (p + shifts[f].double())).norm()) < 1e-6  # still about its point
+
+
+def test_refine_history_with_views_refines_the_point_segments_on_finer_hulls(monkeypatch):
+    """With views, the segments with 1 or 2 points (here bar B, not bar A with 3) go through
+    ``refine_subvoxel`` over the folded frames, and its motions replace theirs with fresh scores."""
+    grid, ref_hull, hulls, shifts, truth, pts, _ = _sliding_bars()
+    tracks = tracks_from_points3d(pts.double())
+    state = segmentation.start(ref_hull, grid, tracks, 0, ((0, 1, 2), (3,)))
+    eye = torch.eye(3, dtype=torch.float64)
+    for f in range(1, hulls.shape[0]):
+        state.hulls[f] = hulls[f]
+        state.targets[f] = segmentation.tolerance_table(hulls[f], 1)
+        state.folded.append(f)
+        for seg, shift in zip(state.segments, (torch.zeros(3), shifts[f])):
+            seg.motions[f] = RigidMotion(eye, shift.double())
+            seg.scores[f] = 0.5
+    config = SegmentationConfig()
+    segmentation._update_masks(state, config)
+    calls = []
+
+    def fake(region, motions, views, grid_, ref, motion_config, ref_points, points, frames):
+        calls.append((views, region.shape[0], tuple(frames), tuple(ref_points.shape), tuple(points.shape)))
+        return RigidMotion(motions.R, motions.t + torch.tensor([0.0, 0.0, 1e-3], dtype=motions.t.dtype))
+
+    monkeypatch.setattr(segmentation, "refine_subvoxel", fake)
+    segmentation.refine_history(state, config, MotionSearchConfig(subvoxel_factor=1), views="views")
+    assert calls == []
+    a_before = dict(state.segments[0].motions)
+    b_before = dict(state.segments[1].motions)
+    segmentation.refine_history(state, config, MotionSearchConfig(), views="views")
+    F = hulls.shape[0]
+    assert len(calls) == 1 and calls[0][0] == "views" and calls[0][2] == tuple(range(1, F))
+    assert calls[0][3:] == ((1, 3), (F, 1, 3))
+    b = state.segments[1]
+    for f in range(1, F):
+        assert state.segments[0].motions[f] is a_before[f]  # 3 points: fixed by them
+        assert float((b.motions[f].t - b_before[f].t)[2]) > 0.5e-3  # the finer refinement's motion, kept
+        assert 0 < b.scores[f] <= 1 and b.scores[f] != 0.5

@@ -222,7 +222,9 @@ def test_refinement_grows_with_the_surface():
     assert counts[1] / counts[0] < 5.0  # 8x the voxels, ~4x the surface
 
 
-@pytest.mark.parametrize("lo,hi,factor", [((2, 1, 3), (9, 7, 8), 3), ((-4, 0, 5), (6, 40, 9), 2), ((0, 0, 0), (1, 1, 1), 4)])
+@pytest.mark.parametrize("lo,hi,factor", [
+    ((2, 1, 3), (9, 7, 8), 3), ((-4, 0, 5), (6, 40, 9), 2), ((0, 0, 0), (1, 1, 1), 4),
+])
 def test_views_carve_box_is_the_finer_hull_cropped(lo, hi, factor, ring_scene):
     cams, sil = ring_scene
     grid = VoxelGrid((-0.3, -0.25, -0.28), 0.05, (12, 10, 11))

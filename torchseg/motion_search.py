@@ -23,13 +23,19 @@ whole voxel set; ``track_motions`` runs frame after frame, each started from the
 Accuracy is bounded by the hull, not the search: on hulls sampled at voxel centres the
 best score sits up to a few degrees off the truth for thin segments a few voxels across
 (the reference hull's aliasing is fixed, so the bias repeats over frames); on
-anti-aliased (fractional) hulls the same searches reach about 0.1 degree.
+anti-aliased (fractional) hulls the same searches reach about 0.1 degree on the toy, but
+still about a degree on limbs 4-5 voxels across, and the best score sits there even for
+the true occupancy of the meshes: the grid itself is the limit. ``refine_subvoxel``
+therefore refines 1-2 point motions last against hulls carved from the silhouettes
+``config.subvoxel_factor`` times finer, in a box around the segment only (the presets at
+1 cm: 0.5-1.4 degrees at worst -> 0.14-0.78).
 """
 
 from __future__ import annotations
 
 import math
 import weakref
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -420,7 +426,7 @@ def refine_subvoxel(
     config: MotionSearchConfig = MotionSearchConfig(),
     ref_points: torch.Tensor | None = None,
     points: torch.Tensor | None = None,
-    frames=None,
+    frames: Sequence[int] | None = None,
 ) -> RigidMotion:
     """Every frame's motion refined against that frame's hull carved ``config.subvoxel_factor`` times finer.
 
@@ -688,7 +694,9 @@ class _Scorer:
         dtype = region.dtype
         # band: (points, weights, values) prepared by the caller (the sub-voxel refinement's, on another grid)
         points, weights, values = _band(region, grid, ref_hull, config, weights) if band is None else band
-        coarse = OccupancyTarget.cached(target, grid.origin, grid.voxel_size, dtype=dtype)
+        # a frame's hull serves many searches and is kept; a box carved for one refinement is not
+        prepare = OccupancyTarget.cached if band is None else OccupancyTarget
+        coarse = prepare(target, grid.origin, grid.voxel_size, dtype=dtype)
         self.full = coarse.region(points, weights, values)
         V = points.shape[0]
         stride = -(-V // config.coarse_max_points) if V else 1

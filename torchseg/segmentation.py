@@ -34,8 +34,14 @@ from .grid import VoxelGrid
 from .hull import Views
 from .labelling import connected_components
 from .motion import RigidMotion
-from .motion_search import (MotionSearchConfig, estimate_motion, refine_motion, refine_subvoxel,
-                            region_near_points, score_motion)
+from .motion_search import (
+    MotionSearchConfig,
+    estimate_motion,
+    refine_motion,
+    refine_subvoxel,
+    region_near_points,
+    score_motion,
+)
 from .scoring import OccupancyTarget
 from .triangulation import Tracks
 

@@ -251,6 +251,31 @@ def test_fit_joints_types_from_the_amount_of_motion():
     assert JOINT_TYPES[int(relaxed.kind[3])] == "hinge"
 
 
+def test_fit_joints_ball_turning_about_nearly_one_axis_takes_that_coordinate_from_the_anchor():
+    """60 degrees about z, tilted 4 degrees about x (over the hinge tolerance: a ball), each frame
+    off by a random degree about a point 6 cm out, as a segment tracked by one point is: the
+    motions barely place the centre along z (eigenvalue ratio ~0.004), so the anchor gives z."""
+    F = 8
+    s = torch.linspace(0, 1, F, dtype=torch.float64)
+    c = torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64)
+    g = torch.Generator().manual_seed(2)
+    b = about(rot((0, 0, 1.0), math.radians(60) * s) @ rot((1.0, 0, 0), math.radians(4) * torch.sin(3 * s)), c)
+    tracked = b.apply(torch.tensor([[0.16, 0.2, 0.3]], dtype=torch.float64).expand(F, 1, 3))[:, 0]
+    error = axis_angle_to_matrix(torch.randn(F, 3, generator=g, dtype=torch.float64) * math.radians(1.0))
+    b = RigidMotion(error, tracked - (error @ tracked[..., None]).squeeze(-1)).compose(b)
+    pair = (RigidMotion.identity(1, F, dtype=torch.float64), RigidMotion(b.R[None], b.t[None]))
+    anchor = (c + torch.tensor([0.004, -0.003, 0.005], dtype=torch.float64))[None]
+    fit = fit_joints(*pair, anchor)
+    full = fit_joints(*pair, anchor, KinematicsConfig(ball_min_spread=0.0))
+    assert JOINT_TYPES[int(fit.kind[0])] == JOINT_TYPES[int(full.kind[0])] == "ball"
+    assert abs(float(fit.center[0, 2] - anchor[0, 2])) < 0.001  # z: the anchor's
+    assert float((fit.center[0, :2] - c[:2]).norm()) < 0.002  # x, y: the motions'
+    assert abs(float(full.center[0, 2] - anchor[0, 2])) > 0.002  # the full solve moves z by the noise
+    # a well spread ball keeps the full solve (``test_fit_joints_ball_matches_lstsq``); so does a zero share
+    a, b2, anchor2, pivot, _ = random_pairs(3, 7, 0, "ball")
+    assert torch.allclose(fit_joints(a, b2, anchor2).center, pivot, atol=1e-9)
+
+
 # kinematic tree on hand-made and synthetic scenes --------------------------------------------
 
 
@@ -407,7 +432,7 @@ def test_bad_inputs():
 @pytest.mark.parametrize("field, value", [
     ("connectivity", 8), ("min_rotation_deg", -1.0), ("hinge_tolerance_deg", float("nan")),
     ("rigid_rotation_deg", 10.0), ("rigid_translation_voxels", "1"), ("contact_weight_mm", -0.5),
-    ("root", 1.5), ("chunk_bytes", 10),
+    ("root", 1.5), ("chunk_bytes", 10), ("ball_min_spread", -0.1),
 ])
 def test_bad_config(field, value):
     with pytest.raises(ConfigError, match=f"kinematics.{field}"):

@@ -44,6 +44,10 @@ class KinematicsConfig:
     """A pair whose relative rotation never reaches this turns too little to locate a centre: undetermined or rigid."""
     hinge_tolerance_deg: float = 2.5
     """Hinge when no frame's relative rotation tilts the best common axis by more than this; ball otherwise."""
+    ball_min_spread: float = 0.01
+    """A ball's centre is solved in full only when its relative rotations turn about their weakest axis at least this
+    share of the strongest (eigenvalue ratio of the normal matrix); below it, rotations about nearly one axis do not
+    place the centre along that axis, and the contact gives that coordinate, as for a hinge."""
     rigid_rotation_deg: float = 2.0
     """Rigid needs the relative rotation to stay under this in every frame (and the drift test below)."""
     rigid_translation_voxels: float = 1.0
@@ -60,7 +64,7 @@ class KinematicsConfig:
             raise ConfigError(f"kinematics.connectivity: expected one of {list(CONNECTIVITIES)}, "
                               f"got {self.connectivity!r}")
         for name in ("min_rotation_deg", "hinge_tolerance_deg", "rigid_rotation_deg",
-                     "rigid_translation_voxels", "contact_weight_mm"):
+                     "rigid_translation_voxels", "contact_weight_mm", "ball_min_spread"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and not isinstance(value, bool)
                     and math.isfinite(value) and value >= 0):
@@ -246,7 +250,8 @@ def fit_joints(motion_a: RigidMotion, motion_b: RigidMotion, anchor: torch.Tenso
     ``M = sum_f (I - R_rel)^T (I - R_rel)``, ``R_rel = R_a^T R_b``; M's least eigenvector is
     the axis that the relative rotations move least, the hinge axis. Per type:
 
-    - ball: the full least-squares centre;
+    - ball: the full least-squares centre, when the relative rotations spread over the axes
+      (M's eigenvalues: least >= ``ball_min_spread`` x largest); else as for a hinge;
     - hinge: the centre is free along the axis, so the solve is restricted to the plane
       through the anchor normal to the axis: the point of the axis line nearest the anchor;
     - rigid, undetermined: the anchor (any point fits a rigid pair).
@@ -299,7 +304,8 @@ def fit_joints(motion_a: RigidMotion, motion_b: RigidMotion, anchor: torch.Tenso
     kind = torch.where(located, torch.where(hinge, HINGE, BALL), torch.where(rigid, RIGID, UNDETERMINED))
 
     # minimise |A c - rhs| over c = anchor + sum_i w_i v_i along the eigenvectors the type frees
-    free = torch.stack([kind == BALL, located, located], -1)  # (P, 3) per ascending eigenvector
+    spread = evals[..., 0] >= config.ball_min_spread * evals[..., 2]
+    free = torch.stack([(kind == BALL) & spread, located, located], -1)  # (P, 3) per ascending eigenvector
     grad = Ab - (M @ anchor.unsqueeze(-1)).squeeze(-1)
     proj = (evecs.transpose(-1, -2) @ grad.unsqueeze(-1)).squeeze(-1)
     tiny = torch.finfo(torch.float64).tiny

@@ -421,9 +421,10 @@ def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:
 
 
 def _refine_subvoxel(state, seg: Segment, own: torch.Tensor, views: Views, config, motion_config) -> bool:
-    """``refine_subvoxel`` of the segment's folded frames that ``refine_motions`` selects; whether any moved."""
+    """``refine_subvoxel`` of the folded frames that ``refine_motions`` selects and where 1 or 2 of the segment's
+    points are present (the others it leaves as they are); whether there were any."""
     ref = state.reference_frame
-    frames = [f for f in state.folded[1:] if _refined_here(state, seg, f, config)]
+    frames = [f for f in state.folded[1:] if _refined_here(state, seg, f, config) and 1 <= _present(state, seg, f) <= 2]
     if not frames:
         return False
     F = state.tracks.points.shape[0]
@@ -442,9 +443,13 @@ def _refine_subvoxel(state, seg: Segment, own: torch.Tensor, views: Views, confi
 
 def _refined_here(state, seg: Segment, frame: int, config) -> bool:
     """Whether ``refine_motions`` refines the segment's motion at ``frame`` (by its points present there)."""
+    return config.refine_motions == "always" or (config.refine_motions == "auto" and _present(state, seg, frame) < 3)
+
+
+def _present(state, seg: Segment, frame: int) -> int:
+    """How many of the segment's points are present both at the reference frame and at ``frame``."""
     ref_pts, cur_pts = _points(state, seg, frame)
-    present = int((~(torch.isnan(ref_pts).any(-1) | torch.isnan(cur_pts).any(-1))).sum())
-    return config.refine_motions == "always" or (config.refine_motions == "auto" and present < 3)
+    return int((~(torch.isnan(ref_pts).any(-1) | torch.isnan(cur_pts).any(-1))).sum())
 
 
 def _points(state, seg: Segment, frame: int) -> tuple[torch.Tensor, torch.Tensor]:

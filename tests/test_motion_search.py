@@ -467,6 +467,11 @@ def test_refine_subvoxel_turns_only_the_frames_it_should(arm_views):
     some = refine_subvoxel(own, perturbed, views, grid, 0, MotionSearchConfig(), points[0], points, frames=[2])
     assert not torch.equal(some.R[2], perturbed.R[2]) and torch.equal(some.R[5], perturbed.R[5])
     assert torch.allclose(some.R[2], refined.R[2])
+    # a cap on the scored points subsamples them evenly: still refined, a little less exactly
+    few = refine_subvoxel(own, perturbed, views, grid, 0, MotionSearchConfig(subvoxel_max_points=1000), points[0],
+                          points)  # of a few thousand
+    err_few, _ = motion_error(few, start, own.mean(0))  # measured: 0.71 degrees on average (200 points: 1.45)
+    assert float(err_few[moved].mean()) < 0.5 * float(err_before[moved].mean())
     # the score of the result as estimate_motion scores it
     assert 0.9 < score_motion(own, hulls[2], grid, refined[2], ref_hull=hulls[0]) <= 1.0
 
@@ -507,6 +512,8 @@ def test_config_validation():
     for bad in (0, 1.5, True):
         with pytest.raises(ConfigError, match="motion.subvoxel_factor: expected an integer >= 1"):
             MotionSearchConfig(subvoxel_factor=bad)
+    with pytest.raises(ConfigError, match="motion.subvoxel_max_points: expected an integer >= 1"):
+        MotionSearchConfig(subvoxel_max_points=0)
     for bad in (0, float("nan"), -1):
         with pytest.raises(ConfigError, match="motion.subvoxel_margin: expected a positive number"):
             MotionSearchConfig(subvoxel_margin=bad)

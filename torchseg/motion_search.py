@@ -120,6 +120,8 @@ class MotionSearchConfig:
     a degree); 1: off."""
     subvoxel_margin: float = 2.0
     """Voxels (of the grid) of finer hull carved around the moved region for that refinement."""
+    subvoxel_max_points: int = 65536
+    """Most region points that refinement scores (an even subsample of the sub-voxels beyond it)."""
 
     def __post_init__(self):
         for name in ("score_mode", "fine_mode"):
@@ -140,7 +142,7 @@ class MotionSearchConfig:
             if not (isinstance(value, (int, float)) and value >= 0 and math.isfinite(value)):
                 raise ConfigError(f"motion.{name}: expected a number >= 0, got {value!r}")
         for name in ("chunk_bytes", "block_evaluations", "coarse_max_points", "so3_grid_size", "refine_starts",
-                     "stencil_iterations"):
+                     "stencil_iterations", "subvoxel_max_points"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"motion.{name}: expected an integer >= 1, got {value!r}")
@@ -511,6 +513,7 @@ def _subvoxel_band(region, views: Views, grid: VoxelGrid, reference_frame: int, 
     points = torch.cat([region[interior], split])
     if points.shape[0] == 0:
         return None
+    points = points[::-(-points.shape[0] // config.subvoxel_max_points)]  # a large segment: an even subsample
     return _band(points, box, occupancy, config, None)
 
 

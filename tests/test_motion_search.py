@@ -277,7 +277,7 @@ def _track(data, segment, count, region_kind, guesses=None, finer=False):
     return rot[1:] / DEG, trans[1:] * 1000
 
 
-# Measured on the presets as generated (2 cm voxels, 8 cameras), the best overlap sits a
+# Measured on the presets at size "small" (2 cm voxels, 8 cameras), the best overlap sits a
 # degree or a few off the truth in some frames: the arm's segments are ellipsoids of
 # revolution about 5 voxels across, so the roll about the long axis rests on a lever of
 # 2-5 cm (1 degree moves the volume by under 1 mm, 1/20 voxel), and the neighbouring
@@ -309,16 +309,16 @@ def test_preset_one_point_search(preset, segment, region_kind, request):
     ("upper_arm", 1, "near", 5.0),
 ])
 def test_preset_search_on_fractions(arm_hand_fractions, segment, count, region_kind, max_deg):
-    # measured on fractions (4^3 sub-samples) at 2 cm, the region tracked: 1.24, 3.25, 2.51, 3.17 degrees
-    # (bool hulls: 1.24, 3.14, 3.31, 4.49); the fine stages score the fractions as given
+    # measured on fractions (4^3 sub-samples) at 2 cm, the region tracked: 1.24, 3.25, 2.49, 3.13 degrees
+    # (bool hulls: 1.24, 3.14, 3.32, 4.50); the fine stages score the fractions as given
     rot, trans = _track(arm_hand_fractions, segment, count, region_kind)
     assert float(rot.max()) < max_deg and float(trans.max()) < 5.0
 
 
 # the grid's voxels limit the searches above; hulls carved 3x finer around the segment (``refine_subvoxel``)
 # take the presets' 1-2 point searches to a degree or two at 2 cm (measured on fractions, max / mean degrees:
-# upper arm 2 points 0.32 / 0.20 and 0.58 / 0.19 near them, 1 point 0.54 / 0.30 and 2.21 / 1.07; forearm 1.28 /
-# 0.46, 1.32 / 0.49, 2.10 / 0.99, 2.21 / 0.99; on the grid alone 1.24-4.81 at worst, 1.00-2.68 on average)
+# upper arm 2 points 0.32 / 0.20 and 0.58 / 0.19 near them, 1 point 0.80 / 0.33 and 2.12 / 1.05; forearm 1.28 /
+# 0.46, 1.32 / 0.49, 2.02 / 0.97, 2.29 / 0.99; on the grid alone 1.24-4.84 at worst, 1.00-2.68 on average)
 @pytest.mark.parametrize("segment", ["upper_arm", "forearm"])
 @pytest.mark.parametrize("count,max_deg,mean_deg", [(2, 1.6, 0.7), (1, 2.7, 1.3)])
 @pytest.mark.parametrize("region_kind", ["segment", "near"])
@@ -349,10 +349,10 @@ def test_preset_hand_without_points(arm_hand, arm_hand_fractions):
 @pytest.mark.parametrize("preset", ["arm", "arm_hand"])
 def test_preset_searches_at_full_size(preset):
     # the presets as generated: 1 cm voxels, fractions, the region tracked over the frames, then every frame
-    # refined on hulls carved 3x finer around the region. Measured max / mean degrees on arm_hand (arm): 2 points
-    # 0.14 / 0.07 and 0.36 / 0.20 (0.30 / 0.12) with the segment, 0.26 / 0.11 and 0.41 / 0.26 (0.31 / 0.13) near
-    # the points; 1 point 0.25 / 0.11 and 0.78 / 0.45 (0.44 / 0.26), 0.60 / 0.31 and 0.73 / 0.49 (0.51 / 0.24);
-    # at most 0.81 mm. On the grid alone: 0.52-1.00 at worst with the segment, 0.98-1.42 near the points.
+    # refined on hulls carved 3x finer around the region. Measured max / mean degrees on arm_hand (arm), upper arm
+    # and forearm: 2 points 0.14 / 0.07 and 0.36 / 0.20 (0.30 / 0.12) with the segment, 0.26 / 0.11 and 0.41 / 0.26
+    # (0.31 / 0.13) near the points; 1 point 0.19 / 0.12 and 0.77 / 0.45 (0.48 / 0.25), 0.60 / 0.27 and 0.73 / 0.48
+    # (0.48 / 0.23); at most 0.81 mm. On the grid alone: 0.52-0.97 with the segment, 0.98-1.49 near the points.
     data = _carved(preset, size="full", fractions=True)
     for segment in ("upper_arm", "forearm"):
         for count in (2, 1):
@@ -450,7 +450,7 @@ def test_refine_subvoxel_turns_only_the_frames_it_should(arm_views):
     err, trans = motion_error(refined, start, own.mean(0))
     moved = [k for k in range(1, len(err)) if k != 3]
     assert float(err_before[moved].min()) > 1.9 * DEG
-    # measured at 2 cm with one point: 0.45-1.27 degrees, 0.7 on average
+    # measured at 2 cm with one point: 0.47-1.20 degrees, 0.78 on average
     assert float(err[moved].max()) < 1.5 * DEG and float(err[moved].mean()) < 0.9 * DEG
     assert float(trans[moved].max()) < 0.003
     assert torch.equal(refined.R[3], perturbed.R[3]) and torch.equal(refined.R[0], perturbed.R[0])
@@ -470,7 +470,7 @@ def test_refine_subvoxel_turns_only_the_frames_it_should(arm_views):
     # a cap on the scored points subsamples them evenly: still refined, a little less exactly
     few = refine_subvoxel(own, perturbed, views, grid, 0, MotionSearchConfig(subvoxel_max_points=1000), points[0],
                           points)  # of a few thousand
-    err_few, _ = motion_error(few, start, own.mean(0))  # measured: 0.71 degrees on average (200 points: 1.45)
+    err_few, _ = motion_error(few, start, own.mean(0))  # measured: 0.73 degrees on average (200 points: 1.52)
     assert float(err_few[moved].mean()) < 0.5 * float(err_before[moved].mean())
     # the score of the result as estimate_motion scores it
     assert 0.9 < score_motion(own, hulls[2], grid, refined[2], ref_hull=hulls[0]) <= 1.0

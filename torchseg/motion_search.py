@@ -28,7 +28,7 @@ still about a degree on limbs 4-5 voxels across, and the best score sits there e
 the true occupancy of the meshes: the grid itself is the limit. ``refine_subvoxel``
 therefore refines 1-2 point motions last against hulls carved from the silhouettes
 ``config.subvoxel_factor`` times finer, in a box around the segment only (the presets at
-1 cm: 0.5-1.4 degrees at worst -> 0.14-0.78).
+1 cm: 0.5-1.5 degrees at worst -> 0.14-0.77).
 """
 
 from __future__ import annotations
@@ -639,8 +639,14 @@ def _distinct_best(scores: torch.Tensor, params: torch.Tensor, separation: float
 
 
 def _stencil_rotation(scorer, R, motions, step, config) -> torch.Tensor:
-    """Stencil over rotations E @ R (all 3^3 offsets about the axes), steps halved to the final step."""
-    offsets = _stencil(3, scorer)  # (27, 3), the centre first
+    """Pattern search over rotations E @ R, steps halved to the final step.
+
+    A star of 7 offsets (the centre and one step either way about each axis) rather than
+    all 3^3 = 27: on the presets' 1-point searches as exact (within 0.1 degree either
+    way) for half the time.
+    """
+    eye = torch.eye(3, device=scorer.device, dtype=scorer.dtype)
+    offsets = torch.cat([torch.zeros(1, 3, device=scorer.device, dtype=scorer.dtype), eye, -eye])  # (7, 3)
     final = math.radians(config.final_rotation_step_deg)
     while True:
         for _ in range(config.stencil_iterations):
@@ -899,13 +905,6 @@ def _cube(radius: float, step: float, scorer: _Scorer) -> torch.Tensor:
     axis = torch.arange(-n, n + 1, device=scorer.device, dtype=scorer.dtype) * step
     pts = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
     return pts[torch.argsort(pts.norm(dim=-1), stable=True)]
-
-
-def _stencil(d: int, scorer: _Scorer) -> torch.Tensor:
-    """All 3^d offsets in {-1, 0, 1}^d (3^d, d), the centre first, then by distance."""
-    axis = torch.tensor([-1.0, 0.0, 1.0], device=scorer.device, dtype=scorer.dtype)
-    pts = torch.stack(torch.meshgrid(*([axis] * d), indexing="ij"), -1).reshape(-1, d)
-    return pts[torch.argsort(pts.abs().sum(-1), stable=True)]
 
 
 def so3_grid(n: int, device=None, dtype=torch.float32) -> torch.Tensor:

@@ -412,10 +412,8 @@ def track_motions(
         motions = motions.to(device=targets.device, dtype=dtype)
         for k in range(F):
             if k != reference_frame:
-                scores[k] = _Scorer.build(region[keep], targets[k], grid, config, ref_hull=ref_hull).score_one(
-                    motions[k])
-    scores[reference_frame] = _Scorer.build(region[keep], ref_hull, grid, config, ref_hull=ref_hull).score_one(
-        motions[reference_frame])
+                scores[k] = score_motion(region[keep], targets[k], grid, motions[k], config, ref_hull)
+    scores[reference_frame] = score_motion(region[keep], ref_hull, grid, motions[reference_frame], config, ref_hull)
     return motions, scores
 
 
@@ -457,7 +455,7 @@ def refine_subvoxel(
     if points is not None:
         check_shape("points", points, (F_, "P", 3))
     factor = config.subvoxel_factor
-    if factor == 1 or region.shape[0] == 0:
+    if factor == 1 or region.shape[0] == 0 or ref_points is None or points is None:
         return motions
     device = views.silhouettes.device
     dtype = region.dtype if region.is_floating_point() else torch.float32
@@ -471,8 +469,6 @@ def refine_subvoxel(
     for k in range(F_) if frames is None else frames:
         if k == reference_frame:
             continue
-        if ref_points is None or points is None:
-            break
         present = ~(torch.isnan(ref_points).any(-1) | torch.isnan(points[k].to(ref_points.device)).any(-1))
         if not 1 <= int(present.sum()) <= 2:
             continue

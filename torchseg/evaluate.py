@@ -147,3 +147,83 @@ def accuracy_table(scores: dict) -> dict:
         out["max rotation error (deg)"] = {r["name"]: r["rotation_deg"] for r in rows}
         out["max translation error (mm)"] = {r["name"]: r["translation_mm"] for r in rows}
     return out
+
+
+def naive_labels(result) -> torch.Tensor:
+    """The naive baseline (X, Y, Z) long: every reference hull voxel takes the cluster of its nearest point.
+
+    The clusters are the run's own (``result.segmentation.segment_points``), the points their
+    triangulated reference positions; labels are 1 + segment index, 0 outside the hull (and
+    everywhere when no point is present at the reference frame).
+    """
+    ref = result.scene.reference_frame
+    hull = result.hulls[ref].cpu()
+    out = torch.zeros(hull.shape, dtype=torch.long)
+    pts, owner = [], []
+    for s, members in enumerate(result.segmentation.segment_points):
+        for n in members:
+            p = result.tracks.points[ref, n].cpu().double()
+            if not bool(torch.isnan(p).any()):
+                pts.append(p)
+                owner.append(s + 1)
+    if not pts:
+        return out
+    centres = result.grid.index_to_world(hull.nonzero().double())
+    P = torch.stack(pts)
+    nearest = torch.cat([torch.cdist(c, P).argmin(1) for c in centres.split(8192)])
+    out[hull] = torch.tensor(owner)[nearest]
+    return out
+
+
+def motion_errors(result, truth, part: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per true segment and frame (S_true, F): rotation (degrees) and translation (mm at the true
+    segment's centroid) error of the predicted segment that matches it best (resolved IoU)."""
+    from .motion import motion_error
+
+    seg, grid = result.segmentation, result.grid
+    hull = result.hulls[result.scene.reference_frame].cpu()
+    part = truth_partition(truth.labels(grid), hull) if part is None else part
+    resolved = seg.resolved.cpu()
+    ids = list(seg.segment_ids)
+    S, F = len(truth.segment_names), truth.motions.batch_shape[1]
+    rot = torch.full((S, F), float("nan"), dtype=torch.float64)
+    trans = torch.full((S, F), float("nan"), dtype=torch.float64)
+    motions = seg.motions.to("cpu", torch.float64)
+    for s in range(S):
+        true_mask = part == s + 1
+        if not ids or not bool(true_mask.any()):
+            continue
+        k = max(range(len(ids)), key=lambda j: mask_iou(resolved == ids[j], true_mask))
+        centre = grid.index_to_world(true_mask.nonzero().double()).mean(0).expand(F, 3)
+        r, t = motion_error(motions[k], truth.motions[s].to(dtype=torch.float64), centre)
+        rot[s], trans[s] = r * 180 / 3.141592653589793, t * 1000
+    return rot, trans
+
+
+def joint_errors(result, truth, part: torch.Tensor | None = None) -> list[float | None]:
+    """Per true joint: the distance (mm) of the fitted joint centre between the two matched segments
+    from the true centre (from the true axis line, for a hinge); None where no such joint was fitted."""
+    seg, grid = result.segmentation, result.grid
+    hull = result.hulls[result.scene.reference_frame].cpu()
+    part = truth_partition(truth.labels(grid), hull) if part is None else part
+    resolved = seg.resolved.cpu()
+    ids = list(seg.segment_ids)
+    match = {}
+    for s in range(len(truth.segment_names)):
+        true_mask = part == s + 1
+        if ids and bool(true_mask.any()):
+            match[s] = ids[max(range(len(ids)), key=lambda j: mask_iou(resolved == ids[j], true_mask))]
+    fitted = {frozenset((j.parent, j.child)): j for j in result.kinematics.joints}
+    out = []
+    for tj in truth.joints:
+        a, b = match.get(tj["parent"]), match.get(tj["child"])
+        j = fitted.get(frozenset((a, b))) if a is not None and b is not None and a != b else None
+        if j is None or j.type in ("rigid", "undetermined"):
+            out.append(None)
+            continue
+        d = torch.tensor(j.center, dtype=torch.float64) - torch.tensor(tj["center"], dtype=torch.float64)
+        if tj["axis"] is not None:
+            axis = torch.tensor(tj["axis"], dtype=torch.float64)
+            d = d - (d @ axis) * axis
+        out.append(float(d.norm()) * 1000)
+    return out

@@ -1,4 +1,5 @@
-"""Write a synthetic preset scene to a folder: ``python -m torchseg.synthetic arm scenes/arm``."""
+"""Write a synthetic preset scene to a folder: ``python -m torchseg.synthetic arm scenes/arm``,
+or ``python -m torchseg.synthetic random --seed 7 scenes/random7`` for a procedural one."""
 
 from __future__ import annotations
 
@@ -6,12 +7,12 @@ import argparse
 import sys
 
 from ..errors import TorchsegError
-from . import PRESETS, SIZES, make_scene
+from . import SCENES, SIZES, make_scene
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m torchseg.synthetic", description=__doc__)
-    p.add_argument("preset", choices=sorted(PRESETS))
+    p.add_argument("preset", choices=SCENES, help="a preset, or random (the procedural scene of --seed)")
     p.add_argument("out", help="scene folder to write (must not exist unless --overwrite)")
     p.add_argument("--size", choices=SIZES, default="full")
     p.add_argument("--seed", type=int, default=0)

@@ -19,9 +19,12 @@ from ..motion import RigidMotion
 from ..scene import Scene
 from .body import Body
 from .presets import PRESETS, Preset
+from .procedural import random_preset
 from .render import render_silhouettes, visible_from
 
 SIZES = ("small", "full")
+SCENES = (*sorted(PRESETS), "random")
+"""what ``make_scene`` generates: the presets by name, and the procedural family"""
 
 
 @dataclass(frozen=True)
@@ -103,7 +106,8 @@ def make_scene(
     points_per_segment: int | dict | None = None,
     reference_frame: int = 0,
 ) -> SyntheticScene:
-    """Generate a preset scene (see ``torchseg.synthetic.presets``).
+    """Generate a preset scene (see ``torchseg.synthetic.presets``), or with ``preset="random"``
+    the procedural scene of ``seed`` (``torchseg.synthetic.procedural``).
 
     size: "small" (half resolution, 2 cm voxels: fast enough for CI) or "full"
     (640x480, the preset's voxel size). noise_px: Gaussian pixel noise of the
@@ -112,11 +116,14 @@ def make_scene(
     k3) for every camera; hidden_segments: names of segments that get no observation
     points; points_per_segment: an int for all or {name: count}.
     """
-    if preset not in PRESETS:
-        raise ConfigError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
+    if preset not in SCENES:
+        raise ConfigError(f"preset: expected one of {list(SCENES)}, got {preset!r}")
     if size not in SIZES:
         raise ConfigError(f"size: expected one of {SIZES}, got {size!r}")
-    spec: Preset = PRESETS[preset]() if frames is None else PRESETS[preset](frames)
+    if preset == "random":
+        spec: Preset = random_preset(seed, frames)
+    else:
+        spec = PRESETS[preset]() if frames is None else PRESETS[preset](frames)
     spec = replace(
         spec,
         noise_px=spec.noise_px if noise_px is None else noise_px,
@@ -130,7 +137,7 @@ def make_scene(
         raise ConfigError(f"reference_frame: expected 0 <= reference_frame < {F}, got {reference_frame}")
     scale = 0.5 if size == "small" else 1.0
     voxel = spec.voxel_size * (2.0 if size == "small" else 1.0)
-    cameras = _ring_cameras(spec, scale, distortion)
+    cameras = _cameras(spec, scale, distortion)
     poses = body.world_poses(spec.joint_poses)  # (F, S, 4, 4)
     posed = [_posed_union(body, poses[f]) for f in range(F)]
     silhouettes = render_silhouettes(cameras, posed)
@@ -180,24 +187,37 @@ def make_scene(
     return SyntheticScene(scene, truth, voxel, spec.name)
 
 
-def _ring_cameras(spec: Preset, scale: float, distortion) -> Cameras:
-    eyes, targets = [], []
+def _cameras(spec: Preset, scale: float, distortion) -> Cameras:
+    """The rings' cameras, then the ones placed one by one; ``scale`` shrinks resolution and focal."""
+    eyes, targets, focal, size, dist = [], [], [], [], []
     for ring in spec.rings:
         a = ring.phase + 2 * math.pi * np.arange(ring.count) / ring.count
-        eyes.append(np.stack([ring.radius * np.cos(a), ring.radius * np.sin(a), np.full(ring.count, ring.height)], -1))
-        targets.append(np.tile(ring.target, (ring.count, 1)))
-    eye = torch.from_numpy(np.concatenate(eyes))
-    target = torch.from_numpy(np.concatenate(targets))
+        eyes += list(np.stack([ring.radius * np.cos(a), ring.radius * np.sin(a), np.full(ring.count, ring.height)], -1))
+        targets += [ring.target] * ring.count
+        focal += [spec.focal] * ring.count
+        size += [spec.resolution] * ring.count
+        dist += [(0.0,) * 5] * ring.count
+    for cam in spec.cameras:
+        eyes.append(cam.eye)
+        targets.append(cam.target)
+        focal.append(cam.focal)
+        size.append(cam.resolution)
+        dist.append(cam.distortion)
+    eye = torch.tensor(np.asarray(eyes, dtype=float))
+    target = torch.tensor(np.asarray(targets, dtype=float))
     R, t = look_at(eye, target, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
     C = len(eye)
-    w, h = (int(round(spec.resolution[0] * scale)), int(round(spec.resolution[1] * scale)))
-    f = spec.focal * scale
-    K = torch.tensor([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]], dtype=torch.float64).expand(C, 3, 3)
-    dist = torch.zeros(C, 5, dtype=torch.float64)
+    wh = [(int(round(w * scale)), int(round(h * scale))) for w, h in size]
+    K = torch.zeros(C, 3, 3, dtype=torch.float64)
+    K[:, 0, 0] = K[:, 1, 1] = torch.tensor(focal, dtype=torch.float64) * scale
+    K[:, 0, 2] = torch.tensor([(w - 1) / 2 for w, _ in wh], dtype=torch.float64)
+    K[:, 1, 2] = torch.tensor([(h - 1) / 2 for _, h in wh], dtype=torch.float64)
+    K[:, 2, 2] = 1
+    D = torch.tensor(dist, dtype=torch.float64)
     if distortion is not None:
-        dist[:] = torch.tensor(distortion, dtype=torch.float64)
+        D[:] = torch.tensor(distortion, dtype=torch.float64)
     names = tuple(f"cam{c:02d}" for c in range(C))
-    return Cameras(names, K.clone().float(), R.float(), t.float(), dist.float(), ((w, h),) * C)
+    return Cameras(names, K.float(), R.float(), t.float(), D.float(), tuple(wh))
 
 
 def _posed_union(body: Body, poses: np.ndarray) -> trimesh.Trimesh:
@@ -235,9 +255,10 @@ def _sample_points(body: Body, counts, clearance: float, rng, cameras: Cameras, 
         joints += [child.offset for child in body.segments if child.parent == s]
         cand, face = trimesh.sample.sample_surface(seg.mesh, 4000, seed=int(rng.integers(1 << 31)))
         normal = seg.mesh.face_normals[face]
-        if joints:
+        if joints:  # away from the joints, nearer where the segment is too short for the clearance
             d = np.min(np.linalg.norm(cand[:, None] - np.asarray(joints)[None], axis=-1), axis=1)
-            cand, normal = cand[d > clearance], normal[d > clearance]
+            far = d > min(clearance, np.quantile(d, 0.75))
+            cand, normal = cand[far], normal[far]
         R = ref_poses[s, :3, :3]
         views = visible_from(cameras, ref_mesh, cand @ R.T + ref_poses[s, :3, 3], normal @ R.T).sum(0)
         keep = views >= min(min_views, views.max())

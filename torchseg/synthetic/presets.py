@@ -29,6 +29,18 @@ class Ring:
     target: tuple[float, float, float] = (0.0, 0.0, 0.5)
 
 
+@dataclass(frozen=True)
+class CameraSpec:
+    """One camera placed by hand: at ``eye`` looking at ``target``, its focal length (px) and
+    resolution (w, h) at full size, OpenCV distortion (k1, k2, p1, p2, k3)."""
+
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float]
+    focal: float
+    resolution: tuple[int, int]
+    distortion: tuple[float, ...] = (0.0,) * 5
+
+
 @dataclass
 class Preset:
     """Everything a synthetic scene is made of, at full size."""
@@ -48,6 +60,8 @@ class Preset:
     joint_clearance: float = 0.06
     """observation points stay this far (m) from every joint of their segment"""
     extras: dict = field(default_factory=dict)
+    cameras: list[CameraSpec] = field(default_factory=list)
+    """cameras placed one by one, after those of ``rings`` (which share ``focal`` and ``resolution``)"""
 
 
 def _ramp(F: int, power: float = 1.0) -> np.ndarray:

@@ -15,4 +15,5 @@ from .generator import (
 )
 from .presets import PRESETS
 
-__all__ = ["PRESETS", "SCENES", "SIZES", "Body", "GroundTruth", "Segment", "SyntheticScene", "make_scene", "read_ground_truth"]
+__all__ = ["PRESETS", "SCENES", "SIZES", "Body", "GroundTruth", "Segment", "SyntheticScene", "make_scene",
+           "read_ground_truth"]

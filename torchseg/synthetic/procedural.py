@@ -46,14 +46,17 @@ def random_preset(seed: int, frames: int | None = None) -> Preset:
     """The procedural scene of ``seed``: body, animation over ``frames`` (default 8-16), cameras."""
     rng = np.random.default_rng([int(seed), 0x5E6])
     family = FAMILIES[int(seed) % len(FAMILIES)]
-    F = int(frames) if frames is not None else int(rng.integers(8, 17))
-    for attempts in range(1, 61):  # redraw body and animation until no two parts collide
+    F = int(rng.integers(8, 17))  # drawn always, so that a seed's body is the same at any frame count
+    F = F if frames is None else int(frames)
+    attempts = 0
+    while True:  # redraw body and animation until no two parts collide
+        attempts += 1
         body = Body(_BUILDERS[family](rng))
         poses = _animate(body, F, rng)
         if not _collides(body, poses):
             break
-    else:  # pragma: no cover - every family settles well within the attempts
-        raise RuntimeError(f"random scene {seed}: no collision-free animation found")
+        if attempts == 60:  # pragma: no cover - every family settles well within the attempts
+            raise RuntimeError(f"random scene {seed}: no collision-free animation found")
     world = body.world_poses(poses)
     lo, hi = _extent(body, world)
     centre, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo) / 2)
@@ -424,7 +427,7 @@ def _cameras(rng, centre: np.ndarray, radius: float, lo: np.ndarray, hi: np.ndar
         eye = centre + distance[c] * direction
         w, h = RESOLUTIONS[int(rng.integers(len(RESOLUTIONS)))]
         target = centre.copy()
-        fill = rng.uniform(0.95, 1.3)  # of the image's half height the object's radius takes
+        fill = rng.uniform(0.7, 0.9)  # of the image's half height the object's radius takes
         if c in zoomed:  # sees only part of the object
             target = lo + rng.uniform(0.25, 0.75, 3) * (hi - lo)
             fill *= rng.uniform(1.6, 2.2)

@@ -44,23 +44,26 @@ RESOLUTIONS = ((640, 480), (800, 600), (1024, 768), (720, 540), (960, 720))
 
 def random_preset(seed: int, frames: int | None = None) -> Preset:
     """The procedural scene of ``seed``: body, animation over ``frames`` (default 8-16), cameras."""
-    rng = np.random.default_rng([int(seed), 0x5E6])
+    # one stream each for the body, its animation and the cameras, so that a seed's body is the
+    # same at any frame count
+    body_rng, motion_rng, camera_rng = (np.random.default_rng([int(seed), 0x5E6, k]) for k in range(3))
     family = FAMILIES[int(seed) % len(FAMILIES)]
-    F = int(rng.integers(8, 17))  # drawn always, so that a seed's body is the same at any frame count
-    F = F if frames is None else int(frames)
+    F = int(motion_rng.integers(8, 17)) if frames is None else int(frames)
     attempts = 0
-    while True:  # redraw body and animation until no two parts collide
+    body = Body(_BUILDERS[family](body_rng))
+    while True:  # redraw the animation until no two parts collide (and, rarely, the body)
         attempts += 1
-        body = Body(_BUILDERS[family](rng))
-        poses = _animate(body, F, rng)
+        poses = _animate(body, F, motion_rng)
         if not _collides(body, poses):
             break
-        if attempts == 60:  # pragma: no cover - every family settles well within the attempts
+        if attempts % 30 == 0:
+            body = Body(_BUILDERS[family](body_rng))
+        if attempts == 120:  # pragma: no cover - every family settles well within the attempts
             raise RuntimeError(f"random scene {seed}: no collision-free animation found")
     world = body.world_poses(poses)
     lo, hi = _extent(body, world)
     centre, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo) / 2)
-    cams = _cameras(rng, centre, radius, lo, hi)
+    cams = _cameras(camera_rng, centre, radius, lo, hi)
     margin = 0.06
     return Preset(
         name=f"random{seed}",
@@ -68,10 +71,10 @@ def random_preset(seed: int, frames: int | None = None) -> Preset:
         joint_poses=poses,
         rings=[],
         bounds=(tuple(float(v) for v in lo - margin), tuple(float(v) for v in hi + margin)),
-        noise_px=float(rng.uniform(0.0, 1.0)),
+        noise_px=float(camera_rng.uniform(0.0, 1.0)),
         occlusion=True,
-        dropout=float(rng.choice([0.0, 0.0, 0.05, 0.1])),
-        joint_clearance=float(rng.uniform(0.02, 0.06)),
+        dropout=float(camera_rng.choice([0.0, 0.0, 0.05, 0.1])),
+        joint_clearance=float(body_rng.uniform(0.02, 0.06)),
         cameras=cams,
         extras={"family": family, "attempts": attempts},
     )

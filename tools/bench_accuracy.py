@@ -121,7 +121,8 @@ def summary(name: str, rows: list[dict]) -> None:
     print(f"  segment count exact on {exact}/{len(ok)} ({exact / len(ok):.0%}); segments found - true: {counts}")
     over = sum(x > 20 for x in rot)
     print(f"  rotation error over segments x frames: median {quantile(rot, 0.5):.2f} deg, "
-          f"p95 {quantile(rot, 0.95):.2f}, max {max(rot, default=math.nan):.1f}; frames over 20 deg: {over} of {len(rot)}")
+          f"p95 {quantile(rot, 0.95):.2f}, max {max(rot, default=math.nan):.1f}; "
+          f"frames over 20 deg: {over} of {len(rot)}")
     print(f"  translation error at the centroid: median {quantile(trans, 0.5):.1f} mm, p95 {quantile(trans, 0.95):.1f}")
     print(f"  joint centre error: median {quantile(joints, 0.5):.1f} mm, p90 {quantile(joints, 0.9):.1f}; "
           f"joints not fitted {sum(r['joints_missing'] for r in ok)} of {sum(r['segments_true'] - 1 for r in ok)}")

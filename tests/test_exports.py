@@ -1,4 +1,10 @@
+import contextlib
+import csv
+import io
 import math
+import os
+import sys
+import tempfile
 
 import numpy as np
 import pygltflib
@@ -8,7 +14,16 @@ import trimesh
 import yourdfpy
 
 from torchseg.errors import ConfigError, ShapeError
-from torchseg.exports import joint_values, to_bvh, to_glb, to_urdf, write_exports
+from torchseg.exports import (
+    ExportConfig,
+    joint_values,
+    physics,
+    to_bvh,
+    to_glb,
+    to_urdf,
+    voxel_inertials,
+    write_exports,
+)
 from torchseg.grid import VoxelGrid
 from torchseg.kinematics import fit_kinematics
 from torchseg.motion import RigidMotion, axis_angle_to_matrix
@@ -29,7 +44,12 @@ def perturb(motions, centres, deg, mm, seed):
 
 
 class Models(dict):
-    """(syn, kinematics, motions) per preset, made on first use; "arm_hand_noisy" has perturbed motions."""
+    """(syn, kinematics, motions) per preset, made on first use; "arm_hand_noisy" has perturbed motions.
+
+    ``labels[key]`` keeps the true labels (X, Y, Z) on ``syn.grid()`` the kinematics were fitted on.
+    """
+
+    labels: dict
 
     def __missing__(self, key):
         name = key.removesuffix("_noisy")
@@ -40,7 +60,9 @@ class Models(dict):
             centres = torch.stack([torch.tensor(m.centroid) for m in syn.truth.meshes])
             motions = perturb(motions, centres, 0.3, 2.0, seed=3)
         ids = list(range(1, len(syn.truth.segment_names) + 1))
-        kin = fit_kinematics(syn.truth.labels(grid), grid, motions, ids, syn.truth.segment_names)
+        labels = syn.truth.labels(grid)
+        kin = fit_kinematics(labels, grid, motions, ids, syn.truth.segment_names)
+        self.labels = {**getattr(self, "labels", {}), key: labels}
         self[key] = (syn, kin, motions)
         return self[key]
 
@@ -367,9 +389,12 @@ def test_glb_z_up_and_empty_mesh():
 
 def test_write_exports_and_single_segment_single_frame(tmp_path):
     grid = VoxelGrid((0, 0, 0), 0.01, (2, 2, 2))
-    kin = fit_kinematics(torch.ones(2, 2, 2, dtype=torch.long), grid, RigidMotion.identity(1, 1), [1], ["only"])
-    paths = write_exports(tmp_path / "run", kin, RigidMotion.identity(1, 1), [trimesh.creation.icosphere()])
-    assert sorted(p.name for p in paths.values()) == ["model.bvh", "model.glb", "model.urdf"]
+    labels = torch.ones(2, 2, 2, dtype=torch.long)
+    kin = fit_kinematics(labels, grid, RigidMotion.identity(1, 1), [1], ["only"])
+    paths = write_exports(tmp_path / "run", kin, RigidMotion.identity(1, 1), [trimesh.creation.icosphere()], labels,
+                          grid)
+    assert sorted(p.name for p in paths.values()) == ["joint_values.csv", "model.bvh", "model.glb", "model.urdf",
+                                                      "model.xml"]
     joints, _, values = parse_bvh(paths["bvh"].read_text())
     assert [j["name"] for j in joints] == ["only"] and values.shape == (1, 6)
     assert np.allclose(joints[0]["offset"], 0.005)
@@ -422,3 +447,435 @@ def test_bvh_euler_angles_near_the_lock_from_float32_motions():
 
     back = rot([0, 0, 1.0], z) @ rot([1.0, 0, 0], x) @ rot([0, 1.0, 0], y)
     assert np.abs(back - R).max() < 1e-6
+
+
+# the physical model and the simulators that load it -----------------------------------------
+
+
+def test_voxel_inertials_of_a_box_are_the_solid_box():
+    # a union of cubes is the solid box exactly: m (b^2 + c^2) / 12 about the centre, axes aligned
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.01, (8, 4, 2))
+    labels = torch.ones(grid.shape, dtype=torch.long)
+    labels[:, :, 1] = 2  # segment 2: an 8 x 4 x 1 slab above segment 1
+    with pytest.warns(UserWarning, match="segment 3 has no voxels"):
+        got = voxel_inertials(labels, grid, [1, 2, 3], density=500.0)
+    a, b, c = 0.08, 0.04, 0.01
+    m = 500.0 * a * b * c
+    assert got.mass[:2] == pytest.approx([m, m], rel=1e-12)
+    assert np.allclose(got.com[0], [0.035, 0.015, 0.0]) and np.allclose(got.com[1], [0.035, 0.015, 0.01])
+    box = np.diag([b * b + c * c, a * a + c * c, a * a + b * b]) * m / 12
+    assert np.allclose(got.inertia[:2], box, rtol=1e-10, atol=1e-18)
+    assert np.allclose(got.axes @ (got.principal[..., None] * np.swapaxes(got.axes, 1, 2)), got.inertia, atol=1e-15)
+    assert np.allclose(np.linalg.det(got.axes), 1.0)
+    assert got.mass[2] == pytest.approx(500.0 * 1e-6)  # no voxels: one voxel's worth, so simulators accept it
+
+
+def test_voxel_inertials_of_a_tilted_cylinder_match_its_mesh():
+    # the cylinder voxelised at 5 mm against trimesh's integral over the mesh; tilted so that the
+    # products of inertia are not zero
+    tilt = trimesh.transformations.rotation_matrix(0.6, [1, 1, 0])
+    cylinder = trimesh.creation.cylinder(radius=0.05, height=0.2, sections=64).apply_transform(tilt)
+    cylinder.density = 800.0
+    grid = VoxelGrid.from_bounds(cylinder.bounds[0] - 0.01, cylinder.bounds[1] + 0.01, 0.005)
+    inside = cylinder.contains(grid.centres(dtype=torch.float64).reshape(-1, 3).numpy())
+    labels = torch.from_numpy(inside.reshape(grid.shape)).long()
+    got = voxel_inertials(labels, grid, [1], density=800.0)
+    assert got.mass[0] == pytest.approx(cylinder.mass, rel=0.02)
+    assert np.linalg.norm(got.com[0] - cylinder.center_mass) < 5e-4
+    assert np.abs(got.inertia[0] - cylinder.moment_inertia).max() < 0.03 * np.abs(cylinder.moment_inertia).max()
+    p = got.principal[0]
+    assert p[0] > 0 and p[0] + p[1] > p[2]
+
+
+def test_voxel_inertials_of_the_presets_are_physical(models):
+    syn, kin, _ = models["humanoid"]
+    got = voxel_inertials(models.labels["humanoid"], syn.grid(), kin.ids, density=1000.0)
+    p = got.principal
+    assert (p[:, 0] > 0).all() and (p[:, 0] + p[:, 1] >= p[:, 2]).all()
+    assert got.mass.sum() == pytest.approx(1000.0 * 0.02**3 * int((models.labels["humanoid"] > 0).sum()))
+
+
+def test_convex_pieces_and_the_hull_fallback(monkeypatch):
+    # an L of two boxes: CoACD cuts it into convex pieces that cover it
+    L = trimesh.boolean.union([trimesh.creation.box((0.2, 0.05, 0.05)),
+                               trimesh.creation.box((0.05, 0.2, 0.05)).apply_translation((0.075, 0.075, 0))])
+    shapes = physics.convex_pieces(L, "coacd", max_pieces=4, threshold=0.05)
+    assert shapes.method == "coacd" and 2 <= len(shapes.pieces) <= 4
+    assert all(p.is_convex and p.is_volume for p in shapes.pieces)
+    assert sum(p.volume for p in shapes.pieces) == pytest.approx(L.volume, rel=0.1)
+    assert physics.convex_pieces(L, "hull").pieces[0].volume == pytest.approx(L.convex_hull.volume)
+
+    def broken(*args):
+        raise RuntimeError("no result")
+
+    monkeypatch.setattr(physics, "_coacd", broken)
+    with pytest.warns(UserWarning, match=r"coacd failed \(RuntimeError: no result\); using the convex hull"):
+        shapes = physics.convex_pieces(L, "coacd")
+    assert shapes.method == "hull" and len(shapes.pieces) == 1
+    assert shapes.pieces[0].volume == pytest.approx(L.convex_hull.volume)
+    with pytest.raises(ConfigError, match="collision: expected one of"):
+        physics.convex_pieces(L, "blender")
+
+
+def test_export_config_refuses_bad_values():
+    with pytest.raises(ConfigError, match=r"export.density: expected a finite number > 0, got -1"):
+        ExportConfig(density=-1)
+    with pytest.raises(ConfigError, match=r"export.mesh_format: expected one of \[.obj., .stl.\], got 'ply'"):
+        ExportConfig(mesh_format="ply")
+    with pytest.raises(ConfigError, match="export.collision_pieces"):
+        ExportConfig(collision_pieces=0)
+
+
+@contextlib.contextmanager
+def captured_output():
+    """Everything written to file descriptors 1 and 2 inside the block (C libraries print there)."""
+    out = io.StringIO()
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        saved = [os.dup(1), os.dup(2)]
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.dup2(tmp.fileno(), 1)
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield out
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            for fd in saved:
+                os.close(fd)
+            tmp.seek(0)
+            out.write(tmp.read().decode(errors="replace"))
+
+
+def read_joint_values(path):
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    return rows[0], np.array(rows[1:], dtype=float)
+
+
+def link_targets(kin, motions):
+    """Link frames (S, F, 4, 4) the replay must give: T_s(f) at the link's origin, and each link's bound (m).
+
+    The bound is the joint residuals (RMS over the frames) up to the root, + 1 mm.
+    """
+    T = matrices(motions)
+    pivots = kin.pivots().numpy()
+    pivots[kin.index(kin.root)] = 0
+    place = np.tile(np.eye(4), (len(kin.ids), 1, 1))
+    place[:, :3, 3] = pivots
+    joint_of = {j.child: j for j in kin.joints}
+    bounds = []
+    for sid in kin.ids:
+        total, s = 1e-3, sid
+        while s in joint_of:
+            total += joint_of[s].residual_mm / 1000
+            s = joint_of[s].parent
+        bounds.append(total)
+    return T @ place[:, None], np.array(bounds)
+
+
+def pose(position, quaternion_xyzw):
+    M = np.eye(4)
+    x, y, z, w = quaternion_xyzw
+    M[:3, :3] = trimesh.transformations.quaternion_matrix([w, x, y, z])[:3, :3]
+    M[:3, 3] = position
+    return M
+
+
+def replay_error(got, want, points):
+    """Largest distance (m) between link-frame points (V, 3) placed by two transforms (4, 4)."""
+    p = np.c_[points, np.ones(len(points))]
+    return float(np.linalg.norm((p @ (got - want).T)[:, :3], axis=1).max())
+
+
+@pytest.fixture(scope="module")
+def exported(models, tmp_path_factory):
+    """Run folders of exports, by preset, with the true labels' meshes (made on first use)."""
+    from torchseg.outputs.meshes import segment_meshes
+
+    cache = {}
+
+    def get(preset):
+        if preset not in cache:
+            syn, kin, motions = models[preset]
+            labels = models.labels[preset]
+            meshes = segment_meshes(labels, syn.grid(), kin.ids)
+            out = tmp_path_factory.mktemp(preset)
+            config = ExportConfig(collision_threshold=0.2)  # a low budget: few pieces, fast
+            cache[preset] = write_exports(out, kin, motions, [meshes[i] for i in kin.ids], labels, syn.grid(),
+                                          frame_time=0.05, config=config)
+        return cache[preset]
+
+    return get
+
+
+PRESETS = ["arm", "arm_hand_noisy", "chain", "humanoid"]
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_pybullet_loads_replays_and_drops_the_urdf(models, exported, preset):
+    import pybullet as pb
+
+    syn, kin, motions = models[preset]
+    paths = exported(preset)
+    inertials = voxel_inertials(models.labels[preset], syn.grid(), kin.ids, 1000.0)
+    client = pb.connect(pb.DIRECT)
+    try:
+        with captured_output() as log:
+            body = pb.loadURDF(str(paths["urdf"]), flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
+        assert "warning" not in log.getvalue().lower(), log.getvalue()
+        names = kin.identifiers()
+        joints = {pb.getJointInfo(body, i, physicsClientId=client)[1].decode(): i
+                  for i in range(pb.getNumJoints(body, physicsClientId=client))}
+        links = {pb.getJointInfo(body, i, physicsClientId=client)[12].decode(): i for i in joints.values()}
+        root = kin.index(kin.root)
+        for s, name in enumerate(names):  # masses as computed from the voxels
+            assert pb.getDynamicsInfo(body, links.get(name, -1), physicsClientId=client)[0] == pytest.approx(
+                inertials.mass[s], rel=1e-6)
+        dyn = pb.getDynamicsInfo(body, -1, physicsClientId=client)
+        base_inertial = pose(dyn[3], dyn[4])  # pybullet places the base by its inertial frame
+        header, table = read_joint_values(paths["joint_values"])
+        column = {n: k for k, n in enumerate(header)}
+        moving = header[9:]
+        assert set(moving) == set(joint_values(kin, motions)) and moving and set(moving) <= set(joints)
+        for n in moving:
+            info = pb.getJointInfo(body, joints[n], physicsClientId=client)
+            assert info[10] > 0 and info[11] > 0  # effort and velocity limits
+        want, bound = link_targets(kin, motions)
+        errors = np.zeros(want.shape[:2])
+        for f, row in enumerate(table):
+            base = pose(row[2:5], [*row[6:9], row[5]]) @ base_inertial
+            pb.resetBasePositionAndOrientation(body, base[:3, 3], _xyzw(base), physicsClientId=client)
+            for n in moving:
+                pb.resetJointState(body, joints[n], row[column[n]], physicsClientId=client)
+            for s, name in enumerate(names):
+                if s == root:
+                    p, q = pb.getBasePositionAndOrientation(body, physicsClientId=client)
+                    got = pose(p, q) @ np.linalg.inv(base_inertial)
+                else:
+                    state = pb.getLinkState(body, links[name], computeForwardKinematics=1, physicsClientId=client)
+                    got = pose(state[4], state[5])
+                centroid = syn.truth.meshes[s].centroid - want[s, 0, :3, 3]  # in the link frame
+                errors[s, f] = replay_error(got, want[s, f], centroid[None])
+        assert (np.sqrt((errors**2).mean(1)) < bound).all(), (errors.max(1), bound)
+        # drop it on a floor: finite and at rest after a second
+        floor = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=client)
+        lowest = min(m.bounds[0, 2] for m in syn.truth.meshes)
+        pb.createMultiBody(0, floor, basePosition=[0, 0, lowest - 0.01], physicsClientId=client)
+        pb.resetBasePositionAndOrientation(body, base_inertial[:3, 3], _xyzw(base_inertial), physicsClientId=client)
+        for n in moving:
+            pb.resetJointState(body, joints[n], 0.0, physicsClientId=client)
+        pb.setGravity(0, 0, -9.81, physicsClientId=client)
+        for step in range(3 * 240):  # pybullet's 240 Hz: finite after 1 s, at rest after 3 s
+            pb.stepSimulation(physicsClientId=client)
+            if step % 240 == 239:
+                p, _ = pb.getBasePositionAndOrientation(body, physicsClientId=client)
+                assert np.isfinite(p).all() and np.linalg.norm(p - base_inertial[:3, 3]) < 2.0
+        v, _ = pb.getBaseVelocity(body, physicsClientId=client)
+        assert np.linalg.norm(v) < 0.1
+    finally:
+        pb.disconnect(client)
+
+
+def _xyzw(M):
+    w, x, y, z = trimesh.transformations.quaternion_from_matrix(M)
+    return [x, y, z, w]
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_mujoco_loads_replays_and_drops_the_mjcf(models, exported, preset):
+    import mujoco
+
+    syn, kin, motions = models[preset]
+    paths = exported(preset)
+    with captured_output() as log:
+        model = mujoco.MjModel.from_xml_path(str(paths["mjcf"]))
+    assert log.getvalue() == ""
+    data = mujoco.MjData(model)
+    names = kin.identifiers()
+    inertials = voxel_inertials(models.labels[preset], syn.grid(), kin.ids, 1000.0)
+    for s, name in enumerate(names):
+        assert model.body(name).mass[0] == pytest.approx(inertials.mass[s], rel=1e-6)
+    header, table = read_joint_values(paths["joint_values"])
+    want, bound = link_targets(kin, motions)
+    errors = np.zeros(want.shape[:2])
+    for f, row in enumerate(table):
+        data.qpos[model.joint("root").qposadr[0]:][:7] = row[2:9]
+        for n, value in zip(header[9:], row[9:]):
+            data.qpos[model.joint(n).qposadr[0]] = value
+        mujoco.mj_kinematics(model, data)
+        for s, name in enumerate(names):
+            got = np.eye(4)
+            got[:3, :3] = data.body(name).xmat.reshape(3, 3)
+            got[:3, 3] = data.body(name).xpos
+            centroid = syn.truth.meshes[s].centroid - want[s, 0, :3, 3]
+            errors[s, f] = replay_error(got, want[s, f], centroid[None])
+    assert (np.sqrt((errors**2).mean(1)) < bound).all(), (errors.max(1), bound)
+    if preset != "arm_hand_noisy":  # exact joints: the replay is exact
+        assert errors.max() < 1e-4
+    # at the zero configuration the visual meshes sit where the segment meshes are (world coordinates)
+    mujoco.mj_resetData(model, data)
+    mujoco.mj_forward(model, data)
+    visual = [g for g in range(model.ngeom) if model.geom_group[g] == 1]
+    assert len(visual) == len(names)
+    for g in visual:
+        mesh = model.geom_dataid[g]
+        start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+        local = model.mesh_vert[start:start + count]
+        world = local @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
+        s = names.index(model.body(model.geom_bodyid[g]).name)
+        obj = trimesh.load(paths["mjcf"].parent / "segments" / f"{kin.ids[s]}.obj", process=False)
+        assert np.allclose([world.min(0), world.max(0)], obj.bounds, atol=1e-6)
+    for seconds in (1, 2, 3):  # dropped: finite after 1 s, at rest after 3 s
+        while data.time < seconds:
+            mujoco.mj_step(model, data)
+        assert np.isfinite(data.xpos).all() and np.isfinite(data.qvel).all()
+    assert np.linalg.norm(data.qvel[:3]) < 0.1 and np.abs(data.qvel).max() < 1.0
+    assert [w.number for w in data.warning] == [0] * len(data.warning)
+
+
+@pytest.mark.parametrize("preset", ["arm_hand_noisy", "humanoid"])
+def test_urdf_of_the_physical_model_in_yourdfpy(models, exported, preset):
+    syn, kin, motions = models[preset]
+    paths = exported(preset)
+    robot = yourdfpy.URDF.load(str(paths["urdf"]))
+    inertials = voxel_inertials(models.labels[preset], syn.grid(), kin.ids, 1000.0)
+    names = kin.identifiers()
+    pivots = kin.pivots().numpy()
+    pivots[kin.index(kin.root)] = 0
+    for s, name in enumerate(names):
+        link = robot.link_map[name]
+        frame = link.inertial.origin  # (4, 4) in the link frame, which has world axes
+        assert link.inertial.mass == pytest.approx(inertials.mass[s], rel=1e-6)
+        assert np.allclose(frame[:3, 3] + pivots[s], inertials.com[s], atol=1e-8)
+        tensor = frame[:3, :3] @ link.inertial.inertia @ frame[:3, :3].T
+        assert np.abs(tensor - inertials.inertia[s]).max() < 1e-7 * inertials.principal[s].max()  # 9 digits
+        assert len(link.collisions) >= 1 and all(c.geometry.mesh.filename.startswith("collision/")
+                                                 for c in link.collisions)
+        assert link.visuals[0].geometry.mesh.filename == f"segments/{kin.ids[s]}.obj"
+    for name in robot.actuated_joint_names:
+        joint = robot.joint_map[name]
+        assert joint.limit.effort > 0 and joint.limit.velocity > 0 and float(joint.dynamics.damping) > 0
+    assert len(robot.scene.geometry) == len(names)  # the OBJ files found through the relative paths
+
+
+# glTF: a strict structural check --------------------------------------------------------------
+
+_COMPONENTS = {5120: 1, 5121: 1, 5122: 2, 5123: 2, 5125: 4, 5126: 4}
+_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+
+
+def check_glb(data: bytes) -> list[str]:
+    """Problems of a binary glTF 2.0 file by the specification's rules (an empty list: valid)."""
+    import json
+    import struct
+
+    problems = []
+    magic, version, length = struct.unpack_from("<4sII", data)
+    if magic != b"glTF" or version != 2 or length != len(data):
+        return [f"header: {magic!r} version {version} length {length} of {len(data)}"]
+    json_length, json_type = struct.unpack_from("<II", data, 12)
+    if json_type != 0x4E4F534A or json_length % 4:
+        problems.append("the first chunk must be JSON, padded to 4 bytes")
+    doc = json.loads(data[20:20 + json_length])
+    offset = 20 + json_length
+    binary = b""
+    if offset < len(data):
+        bin_length, bin_type = struct.unpack_from("<II", data, offset)
+        if bin_type != 0x004E4942 or bin_length % 4 or offset + 8 + bin_length != len(data):
+            problems.append("the second chunk must be BIN, padded to 4 bytes, and end the file")
+        binary = data[offset + 8:offset + 8 + bin_length]
+    if doc.get("asset", {}).get("version") != "2.0":
+        problems.append("asset.version must be 2.0")
+    buffers = doc.get("buffers", [])
+    for i, b in enumerate(buffers):
+        if i == 0 and "uri" not in b and not (0 <= len(binary) - b["byteLength"] < 4):
+            problems.append(f"buffers[0].byteLength {b['byteLength']} does not match the BIN chunk {len(binary)}")
+    views = doc.get("bufferViews", [])
+    for i, v in enumerate(views):
+        if v["buffer"] >= len(buffers) or v.get("byteOffset", 0) + v["byteLength"] > buffers[v["buffer"]]["byteLength"]:
+            problems.append(f"bufferViews[{i}] runs past its buffer")
+    accessors = doc.get("accessors", [])
+    values = {}
+    for i, a in enumerate(accessors):
+        size = _COMPONENTS.get(a["componentType"])
+        if size is None or a["type"] not in _WIDTH or a["count"] < 1:
+            problems.append(f"accessors[{i}]: bad componentType, type or count")
+            continue
+        view = views[a["bufferView"]]
+        start = view.get("byteOffset", 0) + a.get("byteOffset", 0)
+        n = a["count"] * _WIDTH[a["type"]]
+        if start % size or a.get("byteOffset", 0) + n * size > view["byteLength"]:
+            problems.append(f"accessors[{i}] is misaligned or runs past its bufferView")
+            continue
+        dtype = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+        x = np.frombuffer(binary, dtype=dtype[a["componentType"]], count=n, offset=start).reshape(a["count"], -1)
+        values[i] = x
+        if not np.isfinite(x.astype(np.float64)).all():
+            problems.append(f"accessors[{i}] holds non-finite values")
+        for key, reduce in (("min", np.min), ("max", np.max)):
+            if key in a and not np.allclose(a[key], reduce(x, 0), rtol=0, atol=1e-6):
+                problems.append(f"accessors[{i}].{key} does not bound the data")
+    for m, mesh in enumerate(doc.get("meshes", [])):
+        for p in mesh["primitives"]:
+            position = p["attributes"].get("POSITION")
+            if position is None or accessors[position]["type"] != "VEC3" or "min" not in accessors[position]:
+                problems.append(f"meshes[{m}]: POSITION must be a VEC3 accessor with min and max")
+                continue
+            if "indices" in p:
+                index = accessors[p["indices"]]
+                if index["type"] != "SCALAR" or index["componentType"] not in (5121, 5123, 5125) or index["count"] % 3:
+                    problems.append(f"meshes[{m}]: indices must be unsigned scalars, whole triangles")
+                elif values[p["indices"]].max() >= accessors[position]["count"]:
+                    problems.append(f"meshes[{m}]: an index points past the vertices")
+            if p.get("material", 0) >= max(1, len(doc.get("materials", []))):
+                problems.append(f"meshes[{m}]: unknown material")
+    nodes = doc.get("nodes", [])
+    parents = {}
+    for n, node in enumerate(nodes):
+        for c in node.get("children", []):
+            if c >= len(nodes) or c in parents:
+                problems.append(f"nodes[{n}]: child {c} is unknown or has two parents")
+            parents[c] = n
+        if "mesh" in node and node["mesh"] >= len(doc.get("meshes", [])):
+            problems.append(f"nodes[{n}]: unknown mesh")
+        if "rotation" in node and abs(np.linalg.norm(node["rotation"]) - 1) > 1e-6:
+            problems.append(f"nodes[{n}]: rotation is not a unit quaternion")
+    for n in range(len(nodes)):  # no cycles: every chain of parents ends
+        seen, m = set(), n
+        while m in parents:
+            if m in seen:
+                problems.append(f"nodes[{n}] is in a cycle")
+                break
+            seen.add(m)
+            m = parents[m]
+    for scene in doc.get("scenes", []):
+        if any(r in parents for r in scene["nodes"]):
+            problems.append("a scene's root node has a parent")
+    for k, anim in enumerate(doc.get("animations", [])):
+        for sampler in anim["samplers"]:
+            t = values[sampler["input"]][:, 0]
+            if accessors[sampler["input"]]["type"] != "SCALAR" or "min" not in accessors[sampler["input"]]:
+                problems.append(f"animations[{k}]: sampler input must be a SCALAR with min and max")
+            if (np.diff(t) <= 0).any() or t[0] < 0:
+                problems.append(f"animations[{k}]: keyframe times must increase strictly from >= 0")
+            if accessors[sampler["output"]]["count"] != len(t):
+                problems.append(f"animations[{k}]: a LINEAR sampler needs one output per input")
+        for ch in anim["channels"]:
+            path, out = ch["target"]["path"], values[anim["samplers"][ch["sampler"]]["output"]]
+            if ch["target"]["node"] >= len(nodes) or path not in ("translation", "rotation", "scale", "weights"):
+                problems.append(f"animations[{k}]: bad channel target")
+            if path == "rotation" and not np.allclose(np.linalg.norm(out, axis=1), 1, atol=1e-5):
+                problems.append(f"animations[{k}]: rotation keys are not unit quaternions")
+    return problems
+
+
+@pytest.mark.parametrize("preset", ["arm_hand_noisy", "humanoid"])
+def test_glb_passes_a_strict_structural_check(exported, preset):
+    data = exported(preset)["glb"].read_bytes()
+    assert check_glb(data) == []
+    broken = bytearray(data)
+    broken[8:12] = (len(data) + 4).to_bytes(4, "little")
+    assert check_glb(bytes(broken)) != []  # the check does catch a bad file

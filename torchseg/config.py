@@ -17,6 +17,7 @@ import tomllib
 
 from .clustering import ClusteringConfig
 from .errors import ConfigError
+from .exports.physics import ExportConfig
 from .hull import HullConfig
 from .kinematics import KinematicsConfig
 from .motion_search import MotionSearchConfig
@@ -39,7 +40,7 @@ class OutputConfig:
     overlays: bool = True
     """write overlays/<camera>.png: the labels projected onto each reference silhouette"""
     exports: bool = True
-    """write model.bvh, model.urdf and model.glb"""
+    """write model.bvh, model.urdf, model.xml (MuJoCo), model.glb and joint_values.csv ([export] says how)"""
     report: bool = True
     """write report.html"""
     frame_time: float = 1 / 30
@@ -59,6 +60,7 @@ class Config:
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
     kinematics: KinematicsConfig = field(default_factory=KinematicsConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
 
     def __post_init__(self):
         if self.device.split(":")[0] not in DEVICES:

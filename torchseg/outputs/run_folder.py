@@ -101,8 +101,8 @@ def _write_all(result, root: Path, accuracy, progress) -> None:
     if out_cfg.exports:
         from ..exports import write_exports
 
-        write_exports(root, result.kinematics, motions, [meshes[i] for i in seg.segment_ids],
-                      frame_time=out_cfg.frame_time)
+        write_exports(root, result.kinematics, motions, [meshes[i] for i in seg.segment_ids], seg.resolved.cpu(),
+                      grid, frame_time=out_cfg.frame_time, config=result.config.export)
         progress("exports")
     images = {}
     if out_cfg.render:

@@ -1,0 +1,218 @@
+"""Importers: synthetic scenes written in each calibration format (and with masks as PNG and
+mp4) come back as the native scene and segment the same; each format's conventions are
+checked against its own tools where they are installed (pycolmap, OpenCV)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from scipy.spatial.transform import Rotation
+
+from torchseg import pipeline
+from torchseg.cameras import Cameras
+from torchseg.config import load
+from torchseg.convert import convert, main
+from torchseg.errors import SceneError
+from torchseg.importers import read_calibration
+from torchseg.scene import read_scene
+from torchseg.synthetic import make_scene
+
+FRAMES = 4
+DISTORTION = (-0.05, 0.01, 0.001, -0.0015, 0.0)  # OpenCV k1 k2 p1 p2 k3: every format can hold it
+
+
+@pytest.fixture(scope="module")
+def native(tmp_path_factory):
+    """The arm preset (4 frames, distorted cameras), its scene folder and its segmentation."""
+    syn = make_scene("arm", "small", frames=FRAMES, distortion=DISTORTION)
+    root = tmp_path_factory.mktemp("native")
+    syn.write(root / "scene")
+    scene = read_scene(root / "scene")
+    result = pipeline.run(scene, load(None, [f"hull.voxel_size={syn.voxel_size}"]))
+    return syn, root, scene, result
+
+
+def cameras64(scene):
+    c = scene.cameras.to(dtype=torch.float64)
+    return [(n, c.K[i].numpy(), c.R[i].numpy(), c.t[i].numpy(), c.dist[i].numpy(), c.resolution[i])
+            for i, n in enumerate(c.names)]
+
+
+# writers of each format, from a scene -------------------------------------------------------
+
+
+def write_panoptic(scene, folder):
+    cams = [{"name": n, "type": "hd", "resolution": list(res), "K": K.tolist(), "distCoef": d.tolist(),
+             "R": R.tolist(), "t": (t[:, None] * 100).tolist()}  # Panoptic's world is in cm
+            for n, K, R, t, d, res in cameras64(scene)]
+    folder.mkdir(parents=True)
+    (folder / "calibration_synthetic.json").write_text(json.dumps({"calibDataSource": "test", "cameras": cams}))
+    return folder / "calibration_synthetic.json"
+
+
+def write_easymocap(scene, folder):
+    import cv2
+
+    folder.mkdir(parents=True)
+    intri = cv2.FileStorage(str(folder / "intri.yml"), cv2.FILE_STORAGE_WRITE)
+    extri = cv2.FileStorage(str(folder / "extri.yml"), cv2.FILE_STORAGE_WRITE)
+    for fs in (intri, extri):
+        fs.startWriteStruct("names", cv2.FileNode_SEQ)
+        for n in scene.cameras.names:
+            fs.write("", n)
+        fs.endWriteStruct()
+    for n, K, R, t, d, _ in cameras64(scene):
+        intri.write(f"K_{n}", K)
+        intri.write(f"dist_{n}", d[None])
+        extri.write(f"R_{n}", cv2.Rodrigues(R)[0])
+        extri.write(f"Rot_{n}", R)
+        extri.write(f"T_{n}", t[:, None])
+    intri.release()
+    extri.release()
+    return folder
+
+
+def write_colmap_text(scene, folder):
+    """cameras.txt (OPENCV, principal point in COLMAP's corner convention) and images.txt."""
+    folder.mkdir(parents=True)
+    cams, images = ["# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"], ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME"]
+    for i, (n, K, R, t, d, (w, h)) in enumerate(cameras64(scene), start=1):
+        params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, *d[:4]]
+        cams.append(f"{i} OPENCV {w} {h} " + " ".join(repr(float(v)) for v in params))
+        x, y, z, qw = Rotation.from_matrix(R).as_quat()  # scipy: scalar last
+        images.append(" ".join(map(repr, [i, float(qw), float(x), float(y), float(z), *map(float, t)])) +
+                      f" {i} {n}/000000.png")
+        images.append("")  # no 2-D points
+    (folder / "cameras.txt").write_text("\n".join(cams) + "\n")
+    (folder / "images.txt").write_text("\n".join(images) + "\n")
+    (folder / "points3D.txt").write_text("# 3D point list\n")
+    return folder
+
+
+def write_colmap_binary(scene, folder):
+    """The text model, read by pycolmap and written by it in COLMAP's binary format."""
+    import pycolmap
+
+    text = write_colmap_text(scene, folder.with_name(folder.name + "_text"))
+    folder.mkdir(parents=True)
+    pycolmap.Reconstruction(str(text)).write_binary(str(folder))
+    assert (folder / "cameras.bin").is_file() and (folder / "images.bin").is_file()
+    return folder
+
+
+def write_nerfstudio(scene, folder):
+    """transforms.json: camera-to-world in OpenGL axes, shared distortion, per-frame intrinsics."""
+    frames = []
+    for n, K, R, t, d, (w, h) in cameras64(scene):
+        c2w = np.eye(4)
+        c2w[:3, :3], c2w[:3, 3] = R.T, -R.T @ t
+        gl = c2w @ np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes -> OpenGL (y up, looking down -z)
+        frames.append({"file_path": f"images/{n}.png", "transform_matrix": gl.tolist(), "fl_x": K[0, 0],
+                       "fl_y": K[1, 1], "cx": K[0, 2] + 0.5, "cy": K[1, 2] + 0.5, "w": w, "h": h})
+    k1, k2, p1, p2, k3 = DISTORTION
+    data = {"camera_model": "OPENCV", "k1": k1, "k2": k2, "k3": k3, "k4": 0.0, "p1": p1, "p2": p2, "frames": frames}
+    folder.mkdir(parents=True)
+    (folder / "transforms.json").write_text(json.dumps(data))
+    return folder / "transforms.json"
+
+
+WRITERS = {"panoptic": write_panoptic, "easymocap": write_easymocap, "colmap": write_colmap_text,
+           "colmap_bin": write_colmap_binary, "nerfstudio": write_nerfstudio}
+
+
+def write_png_masks(scene, folder, soft=True):
+    """<camera>/<frame + 1, 4 digits>.png; soft: object 210, background 40 (thresholded at 128)."""
+    masks = scene.silhouettes.numpy()
+    for c, name in enumerate(scene.cameras.names):
+        (folder / name).mkdir(parents=True)
+        for f in range(scene.frames):
+            value = np.where(masks[f, c], 210, 40) if soft else masks[f, c] * 255
+            Image.fromarray(value.astype(np.uint8), mode="L").save(folder / name / f"{f + 1:04d}.png")
+    return folder
+
+
+def write_mp4_masks(scene, folder):
+    """videos/<camera>.mp4, H.264 (lossy, yuv420p) of the 0/255 masks."""
+    import av
+
+    folder.mkdir(parents=True)
+    masks = scene.silhouettes.numpy()
+    for c, name in enumerate(scene.cameras.names):
+        with av.open(str(folder / f"{name}.mp4"), "w") as container:
+            stream = container.add_stream("libx264", rate=30, options={"crf": "23"})
+            w, h = scene.cameras.resolution[c]
+            stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+            for f in range(scene.frames):
+                grey = (masks[f, c, :h, :w] * 255).astype(np.uint8)
+                frame = av.VideoFrame.from_ndarray(np.repeat(grey[..., None], 3, -1), format="rgb24")
+                for packet in stream.encode(frame):
+                    container.mux(packet)
+            for packet in stream.encode():
+                container.mux(packet)
+    return str(folder / "{camera}.mp4")
+
+
+def calibration_of(kind):
+    return "colmap" if kind == "colmap_bin" else kind
+
+
+# the round trips -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["panoptic", "easymocap", "colmap", "colmap_bin", "nerfstudio"])
+def test_calibration_round_trip(native, kind, tmp_path):
+    _, _, scene, _ = native
+    path = WRITERS[kind](scene, tmp_path / kind)
+    got = {c.name: c for c in read_calibration(calibration_of(kind), path)}
+    assert sorted(got) == sorted(scene.cameras.names)
+    for n, K, R, t, d, res in cameras64(scene):
+        c = got[n]
+        assert np.allclose(c.K, K, atol=1e-9) and np.allclose(c.R, R, atol=1e-12) and np.allclose(c.t, t, atol=1e-12)
+        assert np.allclose(np.pad(c.dist, (0, 5 - len(c.dist))), d, atol=1e-12)
+        assert c.resolution == (None if kind == "easymocap" else res)
+
+
+def imported(native, kind, masks, tmp_path):
+    syn, root, scene, _ = native
+    path = WRITERS[kind](scene, tmp_path / kind)
+    out = convert(calibration_of(kind), path, masks, tmp_path / "scene", root / "scene" / "observations.csv",
+                  bounds=scene.bounds)
+    return read_scene(out)
+
+
+def resolved_iou(a, b):
+    """Mean over the segments of the IoU of their resolved voxels (the same grid)."""
+    la, lb = a.segmentation.resolved, b.segmentation.resolved
+    ious = [((la == s) & (lb == s)).sum().item() / ((la == s) | (lb == s)).sum().item()
+            for s in a.segmentation.segment_ids]
+    return float(np.mean(ious))
+
+
+@pytest.mark.parametrize("kind", ["panoptic", "easymocap", "colmap", "colmap_bin", "nerfstudio"])
+def test_import_with_png_masks_segments_as_the_native_scene(native, kind, tmp_path):
+    syn, _, scene, result = native
+    masks = write_png_masks(scene, tmp_path / "masks")
+    got = imported(native, kind, masks, tmp_path)
+    assert got.frames == FRAMES and got.cameras.names == scene.cameras.names
+    assert torch.equal(got.silhouettes, scene.silhouettes)
+    assert torch.allclose(got.cameras.K, scene.cameras.K) and torch.allclose(got.cameras.R, scene.cameras.R)
+    assert torch.allclose(got.cameras.t, scene.cameras.t, atol=1e-6)
+    assert torch.equal(got.visible, scene.visible) and torch.allclose(got.uv[got.visible], scene.uv[scene.visible])
+    again = pipeline.run(got, load(None, [f"hull.voxel_size={syn.voxel_size}"]))
+    assert again.segmentation.segment_ids == result.segmentation.segment_ids
+    assert resolved_iou(result, again) == 1.0
+
+
+@pytest.mark.parametrize("kind", ["panoptic", "colmap", "nerfstudio", "easymocap"])
+def test_import_with_mp4_masks_segments_as_the_native_scene(native, kind, tmp_path):
+    syn, _, scene, result = native
+    masks = write_mp4_masks(scene, tmp_path / "videos")
+    got = imported(native, kind, masks, tmp_path)
+    a, b = got.silhouettes, scene.silhouettes
+    assert got.frames == FRAMES
+    assert (a & b).sum() / (a | b).sum() > 0.99  # lossy video, thresholded
+    again = pipeline.run(got, load(None, [f"hull.voxel_size={syn.voxel_size}"]))
+    assert resolved_iou(result, again) >= 0.99

@@ -87,7 +87,8 @@ def _stream_silhouettes(source: MaskSource, names, resolution, threshold: int, r
     for f in range(source.frames):
         for c, reader in enumerate(readers):
             mask = next(reader)
-            Image.fromarray(mask.astype(np.uint8) * 255, mode="L").save(root / "silhouettes" / names[c] / f"{f:06d}.png")
+            image = Image.fromarray(mask.astype(np.uint8) * 255, mode="L")
+            image.save(root / "silhouettes" / names[c] / f"{f:06d}.png")
     for reader in readers:  # a video that decodes to more frames than it has packets raises here
         for _ in reader:
             pass

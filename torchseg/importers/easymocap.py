@@ -61,7 +61,11 @@ def _open(file: Path):
 
     if not file.is_file():
         raise SceneError(file, None, "expected an OpenCV FileStorage file, got no such file")
-    fs = cv2.FileStorage(str(file), cv2.FILE_STORAGE_READ)
+    try:
+        fs = cv2.FileStorage(str(file), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as e:  # OpenCV's parser raises SystemError from its bindings
+        raise SceneError(file, None, f"expected an OpenCV FileStorage file, got one OpenCV cannot parse: "
+                                     f"{str(e).strip().splitlines()[-1]}") from None
     if not fs.isOpened():
         raise SceneError(file, None, "expected an OpenCV FileStorage file, got one OpenCV cannot open")
     return file, fs

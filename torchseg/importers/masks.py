@@ -84,7 +84,8 @@ class MaskSource:
                 if file.suffix.lower() in IMAGE_SUFFIXES and digits:
                     number = int(digits[-1])
                     if number in found:
-                        raise SceneError(file, "frame", f"camera {camera!r}: frame {number} also in {found[number].name}")
+                        raise SceneError(file, "frame",
+                                         f"camera {camera!r}: frame {number} also in {found[number].name}")
                     found[number] = file
         if not found:
             raise SceneError(self._where(camera), "masks", f"camera {camera!r}: expected mask images, got none")

@@ -60,7 +60,10 @@ def read(path: Path) -> list[CameraCalibration]:
                                                             f"got {model!r}")
         try:
             w, h = int(get("w")), int(get("h"))
-            fx = float(get("fl_x")) if get("fl_x") is not None else 0.5 * w / math.tan(0.5 * float(get("camera_angle_x")))
+            if get("fl_x") is not None:
+                fx = float(get("fl_x"))
+            else:
+                fx = 0.5 * w / math.tan(0.5 * float(get("camera_angle_x")))
             if get("fl_y") is not None:
                 fy = float(get("fl_y"))
             elif get("camera_angle_y") is not None:

@@ -1,6 +1,7 @@
 import contextlib
 import csv
 import io
+import logging
 import math
 import os
 import sys
@@ -504,6 +505,9 @@ def test_convex_pieces_and_the_hull_fallback(monkeypatch):
     assert all(p.is_convex and p.is_volume for p in shapes.pieces)
     assert sum(p.volume for p in shapes.pieces) == pytest.approx(L.volume, rel=0.1)
     assert physics.convex_pieces(L, "hull").pieces[0].volume == pytest.approx(L.convex_hull.volume)
+    vhacd = physics.convex_pieces(L, "vhacd", max_pieces=2)
+    assert vhacd.method == "vhacd" and len(vhacd.pieces) == 2 and all(p.is_convex for p in vhacd.pieces)
+    assert sum(p.volume for p in vhacd.pieces) == pytest.approx(L.volume, rel=0.1)
 
     def broken(*args):
         raise RuntimeError("no result")
@@ -737,10 +741,13 @@ def test_mujoco_loads_replays_and_drops_the_mjcf(models, exported, preset):
 
 
 @pytest.mark.parametrize("preset", ["arm_hand_noisy", "humanoid"])
-def test_urdf_of_the_physical_model_in_yourdfpy(models, exported, preset):
+def test_urdf_of_the_physical_model_in_yourdfpy(models, exported, preset, caplog):
     syn, kin, motions = models[preset]
     paths = exported(preset)
-    robot = yourdfpy.URDF.load(str(paths["urdf"]))
+    with caplog.at_level(logging.WARNING):
+        robot = yourdfpy.URDF.load(str(paths["urdf"]))
+        assert robot.validate()
+    assert caplog.records == []
     inertials = voxel_inertials(models.labels[preset], syn.grid(), kin.ids, 1000.0)
     names = kin.identifiers()
     pivots = kin.pivots().numpy()
@@ -879,3 +886,38 @@ def test_glb_passes_a_strict_structural_check(exported, preset):
     broken = bytearray(data)
     broken[8:12] = (len(data) + 4).to_bytes(4, "little")
     assert check_glb(bytes(broken)) != []  # the check does catch a bad file
+
+
+def test_stl_meshes_and_hull_collision_load_in_both_simulators(tmp_path, monkeypatch):
+    import mujoco
+    import pybullet as pb
+
+    kin, motions = box_model("still")
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.01, (8, 4, 4))
+    labels = torch.ones(grid.shape, dtype=torch.long)
+    labels[4:] = 2
+    from torchseg.outputs.meshes import segment_meshes
+
+    meshes = segment_meshes(labels, grid, [1, 2])
+    config = ExportConfig(mesh_format="stl", collision="hull", floor=False)
+    paths = write_exports(tmp_path, kin, motions, [meshes[1], meshes[2]], labels, grid, config=config)
+    assert sorted(p.name for p in (tmp_path / "collision").iterdir()) == ["1_0.stl", "2_0.stl"]
+    assert sorted(p.name for p in (tmp_path / "segments").iterdir()) == ["1.stl", "2.stl"]
+    assert "collision:" not in paths["urdf"].read_text()  # "hull" was asked for: no fallback to report
+    model = mujoco.MjModel.from_xml_path(str(paths["mjcf"]))
+    assert model.nbody == 3 and model.njnt == 1 and model.ngeom == 4  # world, 2 bodies; free root; child welded
+    client = pb.connect(pb.DIRECT)
+    try:
+        body = pb.loadURDF(str(paths["urdf"]), flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
+        assert pb.getNumJoints(body, physicsClientId=client) == 1
+        assert pb.getDynamicsInfo(body, 0, physicsClientId=client)[0] == pytest.approx(1000 * 64e-6)
+    finally:
+        pb.disconnect(client)
+
+    def broken(*args):
+        raise RuntimeError("no result")
+
+    monkeypatch.setattr(physics, "_coacd", broken)  # the fallback is said in the URDF, and warned
+    with pytest.warns(UserWarning, match="coacd failed"):
+        paths = write_exports(tmp_path / "fallback", kin, motions, [meshes[1], meshes[2]], labels, grid)
+    assert paths["urdf"].read_text().count("collision: coacd gave no pieces; the convex hull") == 2

@@ -921,3 +921,79 @@ def test_stl_meshes_and_hull_collision_load_in_both_simulators(tmp_path, monkeyp
     with pytest.warns(UserWarning, match="coacd failed"):
         paths = write_exports(tmp_path / "fallback", kin, motions, [meshes[1], meshes[2]], labels, grid)
     assert paths["urdf"].read_text().count("collision: coacd gave no pieces; the convex hull") == 2
+
+
+def test_a_run_folder_replays_its_segments_json_in_both_simulators(tmp_path):
+    # the whole chain from a run: the pipeline's own motions, joints and residuals, read back from files only
+    import json
+
+    import mujoco
+    import pybullet as pb
+
+    from torchseg import pipeline
+    from torchseg.config import load
+    from torchseg.outputs.run_folder import write_run
+
+    syn = make_scene("arm_hand", "small", frames=5)
+    config = load(None, [f"hull.voxel_size={syn.voxel_size}", "output.render=false", "output.animation=false",
+                         "output.overlays=false", "output.report=false", "export.collision=hull"])
+    run = write_run(pipeline.run(syn.scene, config), tmp_path / "run")
+    segments = json.loads((run / "segments.json").read_text())["segments"]
+    joints = json.loads((run / "joints.json").read_text())
+    header, table = read_joint_values(run / "joint_values.csv")
+    parent = {j["child"]: j for j in joints["joints"]}
+    names = {}
+    for line in (run / "model.urdf").read_text().splitlines():  # link name of each segment, by its mesh file
+        if 'filename="segments/' in line:
+            names[int(line.split("segments/")[1].split(".")[0])] = link
+        elif "<link name=" in line:
+            link = line.split('"')[1]
+    model = mujoco.MjModel.from_xml_path(str(run / "model.xml"))
+    data = mujoco.MjData(model)
+    client = pb.connect(pb.DIRECT)
+    try:
+        body = pb.loadURDF(str(run / "model.urdf"), flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
+        index = {pb.getJointInfo(body, i, physicsClientId=client)[1].decode(): i
+                 for i in range(pb.getNumJoints(body, physicsClientId=client))}
+        link_index = {pb.getJointInfo(body, i, physicsClientId=client)[12].decode(): i for i in index.values()}
+        dyn = pb.getDynamicsInfo(body, -1, physicsClientId=client)
+        base_inertial = pose(dyn[3], dyn[4])
+        errors = {"mujoco": [], "pybullet": []}
+        for f, row in enumerate(table):
+            data.qpos[:7] = row[2:9]
+            for n, value in zip(header[9:], row[9:]):
+                data.qpos[model.joint(n).qposadr[0]] = value
+                pb.resetJointState(body, index[n], value, physicsClientId=client)
+            base = pose(row[2:5], [*row[6:9], row[5]]) @ base_inertial
+            pb.resetBasePositionAndOrientation(body, base[:3, 3], _xyzw(base), physicsClientId=client)
+            mujoco.mj_kinematics(model, data)
+            for seg in segments:
+                sid, name = seg["id"], names[seg["id"]]
+                motion = seg["motion"][f]
+                T = np.eye(4)
+                T[:3, :3], T[:3, 3] = motion["R"], motion["t"]
+                pivot = np.asarray(parent[sid]["center"]) if sid in parent else np.zeros(3)
+                centroid = trimesh.load(run / "segments" / f"{sid}.ply").centroid
+                want = T @ np.r_[centroid, 1.0]
+                mj = np.eye(4)
+                mj[:3, :3], mj[:3, 3] = data.body(name).xmat.reshape(3, 3), data.body(name).xpos
+                if sid == joints["root"]:
+                    p, q = pb.getBasePositionAndOrientation(body, physicsClientId=client)
+                    bullet = pose(p, q) @ np.linalg.inv(base_inertial)
+                else:
+                    state = pb.getLinkState(body, link_index[name], computeForwardKinematics=1, physicsClientId=client)
+                    bullet = pose(state[4], state[5])
+                local = np.r_[centroid - pivot, 1.0]
+                errors["mujoco"].append((sid, np.linalg.norm((mj @ local - want)[:3])))
+                errors["pybullet"].append((sid, np.linalg.norm((bullet @ local - want)[:3])))
+    finally:
+        pb.disconnect(client)
+    for sim, found in errors.items():
+        for seg in segments:
+            sid, bound = seg["id"], 1e-3
+            s = sid
+            while s in parent:
+                bound += parent[s]["residual_mm"] / 1000
+                s = parent[s]["parent"]
+            e = np.array([err for i, err in found if i == sid])
+            assert np.sqrt((e**2).mean()) < bound, (sim, sid, e.max(), bound)

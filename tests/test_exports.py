@@ -6,6 +6,7 @@ import math
 import os
 import sys
 import tempfile
+from pathlib import Path
 
 import numpy as np
 import pygltflib
@@ -942,12 +943,9 @@ def test_a_run_folder_replays_its_segments_json_in_both_simulators(tmp_path):
     joints = json.loads((run / "joints.json").read_text())
     header, table = read_joint_values(run / "joint_values.csv")
     parent = {j["child"]: j for j in joints["joints"]}
-    names = {}
-    for line in (run / "model.urdf").read_text().splitlines():  # link name of each segment, by its mesh file
-        if 'filename="segments/' in line:
-            names[int(line.split("segments/")[1].split(".")[0])] = link
-        elif "<link name=" in line:
-            link = line.split('"')[1]
+    urdf = yourdfpy.URDF.load(str(run / "model.urdf"), load_meshes=False)
+    names = {int(Path(link.visuals[0].geometry.mesh.filename).stem): link.name  # segment id -> link, by its mesh
+             for link in urdf.robot.links if link.visuals}
     model = mujoco.MjModel.from_xml_path(str(run / "model.xml"))
     data = mujoco.MjData(model)
     client = pb.connect(pb.DIRECT)

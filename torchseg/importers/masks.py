@@ -3,7 +3,7 @@
 - a folder ``MASKS`` of per-camera folders ``MASKS/<camera>/<frame>.<png|jpg|...>``, any
   (zero-padded or not) numbering: frame numbers are the last run of digits of each file name;
 - a pattern with ``{camera}`` and ``{frame}`` fields naming images, e.g.
-  ``masks/{camera}/mask_{frame}.png`` (``{frame}``: digits);
+  ``masks/{camera}/mask_{frame}.png`` (``{frame}``: digits, in the file name);
 - a pattern with only ``{camera}`` naming one video per camera, e.g. ``videos/{camera}.mp4``,
   decoded with PyAV in order, every frame (no seeking, so frame-accurate).
 

@@ -46,8 +46,8 @@ def to_urdf(kin: Kinematics, motions: RigidMotion | None = None, mesh_paths=None
     """The URDF (XML text) of the model.
 
     motions: batch (S, F) frame_f_from_ref or None (sets the revolute limits). mesh_paths:
-    (S,) file names for the links' meshes (None: no mesh), default ``segments/<id>.ply``. physics: masses,
-    collision pieces and limits (``physics.physical_model``), or None.
+    (S,) file names for the links' meshes (None: no mesh), default ``segments/<id>.ply``.
+    physics: masses, collision pieces and limits (``physics.physical_model``), or None.
     """
     S = len(kin.ids)
     if mesh_paths is None:
@@ -145,7 +145,7 @@ def joint_values(kin: Kinematics, motions: RigidMotion) -> dict[str, np.ndarray]
 
 
 def _joint(robot: ET.Element, name: str, kind: str, parent: str, child: str, origin, axis, physics=None,
-           limit=None) -> ET.Element:
+           limit=None) -> None:
     joint = ET.SubElement(robot, "joint", name=name, type=kind)
     ET.SubElement(joint, "parent", link=parent)
     ET.SubElement(joint, "child", link=child)
@@ -156,7 +156,6 @@ def _joint(robot: ET.Element, name: str, kind: str, parent: str, child: str, ori
         ET.SubElement(joint, "limit", **limit)
     if physics is not None and kind != "fixed":
         ET.SubElement(joint, "dynamics", damping=f"{physics.config.damping:.6g}", friction="0")
-    return joint
 
 
 def _inertial(link: ET.Element, com, axes, mass: float, principal) -> None:

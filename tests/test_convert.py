@@ -3,6 +3,7 @@ mp4) come back as the native scene and segment the same; each format's conventio
 checked against its own tools where they are installed (pycolmap, OpenCV)."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -350,3 +351,19 @@ def test_image_patterns_tracker_arrays_and_the_command_line(native, tmp_path, ca
     assert code == 2 and "nowhere [model]: expected a COLMAP model folder" in err and err.count("\n") == 1
     assert main(["--calibration", "colmap", str(calibration), "--masks", pattern, "--out", str(tmp_path / "out")]) == 2
     assert "pass overwrite" in capsys.readouterr().err
+
+
+def test_instant_ngp_field_of_view_and_a_pose_in_opengl_axes(tmp_path):
+    # a camera at (0, 0, 2) looking down -z in OpenGL axes (the identity rotation) looks at the
+    # origin: in OpenCV axes it is turned half a turn about x, and the origin is straight ahead
+    pose = np.eye(4)
+    pose[2, 3] = 2.0
+    data = {"camera_angle_x": 2 * math.atan(0.5), "w": 200, "h": 100, "frames": [
+        {"file_path": "./images/r_0.png", "transform_matrix": pose.tolist()}]}
+    (tmp_path / "transforms.json").write_text(json.dumps(data))
+    (cam,) = read_calibration("nerfstudio", tmp_path)
+    assert cam.name == "r_0" and cam.resolution == (200, 100)
+    assert np.allclose(cam.K, [[200, 0, 99.5], [0, 200, 49.5], [0, 0, 1]])  # fx = w / 2 / tan(fov / 2)
+    assert np.allclose(cam.R, np.diag([1.0, -1.0, -1.0])) and np.allclose(cam.t, [0, 0, 2])
+    x = cam.R @ np.array([0.0, 0.1, 0.0]) + cam.t  # a point above the origin (+y up in that world)
+    assert x[2] == pytest.approx(2.0) and x[1] < 0  # in front, and up in the image (v decreases)

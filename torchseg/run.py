@@ -11,9 +11,18 @@ import argparse
 import os
 import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+
+if TYPE_CHECKING:
+    from .config import Config
+    from .pipeline import Progress, RunResult
+    from .scene import Scene
+    from .synthetic import GroundTruth
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -46,24 +55,14 @@ def main(argv=None) -> int:
 
 
 def _main(args) -> int:
-    import torch
-
     from . import config as config_module
-    from . import pipeline
-    from .evaluate import score_run
-    from .outputs.run_folder import check_target, summary, write_run
-    from .scene import read_scene
+    from .outputs.run_folder import summary
 
     overrides = list(args.overrides)
     if args.device:
         overrides.append(f"device={args.device}")
     config = config_module.load(args.config, overrides)
-    if config.device == "cuda" and not torch.cuda.is_available():
-        from .errors import ConfigError
 
-        raise ConfigError("device: cuda was asked for but torch sees no CUDA device")
-
-    truth = None
     if args.scene is None:
         from .synthetic import make_scene
 
@@ -74,21 +73,66 @@ def _main(args) -> int:
 
             config = dataclasses.replace(config, hull=dataclasses.replace(config.hull, voxel_size=syn.voxel_size))
     else:
-        scene = read_scene(args.scene)
-        if (args.scene / "ground_truth" / "segments.json").exists():
-            from .synthetic import read_ground_truth
-
-            truth = read_ground_truth(args.scene, scene.point_ids)
-    out = check_target(args.out or Path("runs") / scene.name, args.overwrite)
-
+        scene, truth = load_scene(args.scene)
     bars = _Bars(disabled=args.quiet)
-    t0 = time.perf_counter()
-    result = pipeline.run(scene, config, progress=bars.update)
-    accuracy = score_run(result, truth) if truth is not None else None
-    write_run(result, out, overwrite=args.overwrite, accuracy=accuracy, progress=bars.output)
+    done = segment_scene(scene, truth, config, args.out or Path("runs") / scene.name, overwrite=args.overwrite,
+                         progress=bars.update, output_progress=bars.output)
     bars.close()
-    _print_summary(summary(result), result, accuracy, out, time.perf_counter() - t0)
+    _print_summary(summary(done.result), done.result, done.accuracy, done.out, done.seconds)
     return 0
+
+
+@dataclass(frozen=True)
+class SceneRun:
+    """What ``segment_scene`` did: the pipeline's result, its ground-truth scores, where it went, how long."""
+
+    result: RunResult
+    accuracy: dict | None
+    """``evaluate.score_run`` of the result, None without ground truth"""
+    out: Path
+    seconds: float
+    """wall seconds of the pipeline, the scoring and the writing of the run folder"""
+
+
+def load_scene(scene_dir: str | Path) -> tuple[Scene, GroundTruth | None]:
+    """The scene of a folder and its ``ground_truth/`` when it has one (generated scenes do)."""
+    from .scene import read_scene
+
+    scene_dir = Path(scene_dir)
+    scene = read_scene(scene_dir)
+    truth = None
+    if (scene_dir / "ground_truth" / "segments.json").exists():
+        from .synthetic import read_ground_truth
+
+        truth = read_ground_truth(scene_dir, scene.point_ids)
+    return scene, truth
+
+
+def segment_scene(scene: Scene, truth: GroundTruth | None, config: Config, out: str | Path, *,
+                  overwrite: bool = False, progress: Progress | None = None,
+                  output_progress: Callable[[str], None] | None = None) -> SceneRun:
+    """Run the pipeline on ``scene``, score it against ``truth`` and write the run folder ``out`` atomically.
+
+    What ``python -m torchseg.run`` and every task of ``python -m torchseg.batch`` do. An
+    existing ``out`` is refused (FileExistsError) before any work unless ``overwrite``;
+    ``progress(stage, done, total)`` follows the pipeline, ``output_progress(part)`` the writing.
+    """
+    import torch
+
+    from . import pipeline
+    from .evaluate import score_run
+    from .outputs.run_folder import check_target, write_run
+
+    if config.device.startswith("cuda") and not torch.cuda.is_available():
+        from .errors import ConfigError
+
+        raise ConfigError("device: cuda was asked for but torch sees no CUDA device")
+    out = check_target(out, overwrite)
+    t0 = time.perf_counter()
+    result = pipeline.run(scene, config, progress=progress)
+    accuracy = score_run(result, truth) if truth is not None else None
+    write_run(result, out, overwrite=overwrite, accuracy=accuracy, progress=output_progress)
+    return SceneRun(result, accuracy, out, time.perf_counter() - t0)
 
 
 class _Bars:

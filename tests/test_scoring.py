@@ -284,3 +284,120 @@ def test_cached_target_is_shared_until_the_tensor_changes():
     occ[1, 2, 3] = 1.0  # an in-place change
     b = OccupancyTarget.cached(occ, (0.0, 0.0, 0.0), 0.1)
     assert b is not a and float(b.sample(torch.tensor([[0.1, 0.2, 0.3]]))[0]) == 1.0
+
+
+def _regions(seed=12, sizes=(300, 57, 1, 180), K=20, dtype=torch.float64):
+    """Regions of several sizes over one occupancy, each with its own K candidates."""
+    occ, origin, _, _, _ = _scene(seed=seed, dtype=dtype)
+    g = torch.Generator().manual_seed(seed + 100)
+    regions, Rs, ts = [], [], []
+    for i, V in enumerate(sizes):
+        _, _, points, R, t = _scene(seed=seed + 1 + i, V=max(V, 1), K=K, dtype=dtype)  # V = 0: an empty region
+        regions.append(points[:V])
+        Rs.append(R)
+        ts.append(t + torch.randn(K, 3, generator=g, dtype=dtype) * VS)
+    return occ, origin, regions, torch.stack(Rs), torch.stack(ts)
+
+
+def _padded(regions, fill=math.nan):
+    V = max(p.shape[0] for p in regions)
+    points = torch.full((len(regions), V, 3), fill, dtype=regions[0].dtype)
+    mask = torch.zeros(len(regions), V, dtype=torch.bool)
+    for b, p in enumerate(regions):
+        points[b, :len(p)] = p
+        mask[b, :len(p)] = True
+    return points, mask
+
+
+@pytest.mark.parametrize("mode", ["nearest", "trilinear"])
+def test_batch_of_regions_equals_the_per_region_loop(device, mode):
+    occ, origin, regions, R, t = _regions()
+    occ, origin, R, t = occ.to(device), origin.to(device), R.to(device), t.to(device)
+    regions = [p.to(device) for p in regions]
+    loop = torch.stack([score_rigid_motions(p, R[b], t[b], occ, origin, VS, mode=mode)
+                        for b, p in enumerate(regions)])  # (B, K)
+    listed = score_rigid_motions(regions, R, t, occ, origin, VS, mode=mode)
+    assert listed.shape == (4, 20) and listed.dtype == torch.float64 and listed.device.type == device.type
+    torch.testing.assert_close(listed, loop, rtol=0, atol=1e-12)
+    points, mask = _padded([p.cpu() for p in regions])  # NaN where padded: the mask hides it
+    masked = score_rigid_motions(points.to(device), R, t, occ, origin, VS, mode=mode, mask=mask.to(device))
+    torch.testing.assert_close(masked, loop, rtol=0, atol=1e-12)
+    assert float(loop.std(1).min()) > 0.01  # every region's candidates score differently
+    if mode == "nearest":
+        torch.testing.assert_close(loop[0].cpu(), _loop_scores(regions[0], R[0], t[0], occ, origin), rtol=0,
+                                   atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["nearest", "trilinear"])
+def test_batch_weights_and_values_equal_the_loop(mode):
+    occ, origin, regions, R, t = _regions(seed=20, sizes=(120, 40, 75))
+    g = torch.Generator().manual_seed(21)
+    w = [torch.rand(len(p), generator=g, dtype=torch.float64) for p in regions]
+    v = [(torch.rand(len(p), generator=g, dtype=torch.float64) < 0.6).double() for p in regions]
+    loop = torch.stack([score_rigid_motions(p, R[b], t[b], occ, origin, VS, mode=mode, weights=w[b], values=v[b])
+                        for b, p in enumerate(regions)])
+    got = score_rigid_motions(regions, R, t, occ, origin, VS, mode=mode, weights=w, values=v)
+    torch.testing.assert_close(got, loop, rtol=0, atol=1e-12)
+    points, mask = _padded(regions, fill=0.0)
+    wp, vp = _padded([x[:, None].expand(-1, 3) for x in w], 0.0)[0][..., 0], _padded(
+        [x[:, None].expand(-1, 3) for x in v], 0.0)[0][..., 0]
+    got = score_rigid_motions(points, R, t, occ, origin, VS, mode=mode, weights=wp, values=vp, mask=mask)
+    torch.testing.assert_close(got, loop, rtol=0, atol=1e-12)
+    small = score_rigid_motions(regions, R, t, occ, origin, VS, mode=mode, weights=w, values=v, chunk_bytes=1,
+                                block_evaluations=1)
+    torch.testing.assert_close(small, loop, rtol=0, atol=1e-12)
+
+
+def test_batch_float32_matches_loop_up_to_rounding_ties():
+    occ, origin, regions, R, t = _regions(seed=30, sizes=(900, 400), dtype=torch.float64)
+    loop = torch.stack([score_rigid_motions(p, R[b], t[b], occ, origin, VS) for b, p in enumerate(regions)])
+    got = score_rigid_motions([p.float() for p in regions], R.float(), t.float(), occ, origin.float(), VS)
+    assert got.dtype == torch.float32
+    # float32 may put a point exactly on a cell face on the other side than float64 does
+    assert float((got.double() - loop).abs().max()) <= 2 / 400 + 1e-6
+    tri = score_rigid_motions([p.float() for p in regions], R.float(), t.float(), occ, origin.float(), VS,
+                              mode="trilinear")
+    tri_loop = torch.stack([score_rigid_motions(p, R[b], t[b], occ, origin, VS, mode="trilinear")
+                            for b, p in enumerate(regions)])
+    torch.testing.assert_close(tri.double(), tri_loop, rtol=0, atol=1e-4)
+
+
+def test_batch_trilinear_gradients_equal_the_loop():
+    occ, origin, regions, R, t = _regions(seed=40, sizes=(30, 12), K=3)
+    soft = torch.rand(occ.shape, generator=torch.Generator().manual_seed(41), dtype=torch.float64)
+    R1, t1 = R.clone().requires_grad_(True), t.clone().requires_grad_(True)
+    score_rigid_motions(regions, R1, t1, soft, origin, VS, mode="trilinear").square().sum().backward()
+    R2, t2 = R.clone().requires_grad_(True), t.clone().requires_grad_(True)
+    sum(score_rigid_motions(p, R2[b], t2[b], soft, origin, VS, mode="trilinear").square().sum()
+        for b, p in enumerate(regions)).backward()
+    torch.testing.assert_close(R1.grad, R2.grad, rtol=0, atol=1e-10)
+    torch.testing.assert_close(t1.grad, t2.grad, rtol=0, atol=1e-10)
+    assert float(t1.grad.abs().max()) > 0
+
+
+def test_batch_empty_regions_and_bad_inputs():
+    occ, origin, regions, R, t = _regions(seed=50, sizes=(40, 0, 25), K=5)
+    got = score_rigid_motions(regions, R, t, occ, origin, VS)
+    assert got.shape == (3, 5) and float(got[1].abs().sum()) == 0 and float(got[0].sum()) > 0
+    none = score_rigid_motions(regions, R[:, :0], t[:, :0], occ, origin, VS)
+    assert none.shape == (3, 0)
+    zero_w = score_rigid_motions(regions, R, t, occ, origin, VS,
+                                 weights=[torch.zeros(len(p), dtype=torch.float64) for p in regions])
+    assert float(zero_w.abs().sum()) == 0
+    with pytest.raises(ShapeError, match=r"R: expected shape \(3, K, 3, 3\), got \(2, 5, 3, 3\)"):
+        score_rigid_motions(regions, R[:2], t, occ, origin, VS)
+    with pytest.raises(ShapeError, match="same K"):
+        score_rigid_motions(regions, R, t[:, :4], occ, origin, VS)
+    with pytest.raises(ShapeError, match=r"points\[1\]: expected shape \(V, 3\)"):
+        score_rigid_motions([regions[0], regions[1][:, :2]], R[:2], t[:2], occ, origin, VS)
+    points, mask = _padded(regions)
+    with pytest.raises(ShapeError, match="non-finite"):
+        score_rigid_motions(points, R, t, occ, origin, VS)  # NaN padding needs its mask
+    with pytest.raises(ShapeError, match=r"mask: expected shape \(3, 40\), got \(3, 39\)"):
+        score_rigid_motions(points, R, t, occ, origin, VS, mask=mask[:, :39])
+    with pytest.raises(ShapeError, match="mask: only for a batch"):
+        score_rigid_motions(regions[0], R[0], t[0], occ, origin, VS, mask=mask[0])
+    with pytest.raises(ShapeError, match="weights: expected a list of 3"):
+        score_rigid_motions(regions, R, t, occ, origin, VS, weights=torch.ones(3, 40, dtype=torch.float64))
+    with pytest.raises(ConfigError, match="mode"):
+        score_rigid_motions(regions, R, t, occ, origin, VS, mode="cubic")

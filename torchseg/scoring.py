@@ -65,6 +65,7 @@ def score_rigid_motions(
     weights: torch.Tensor | None = None,
     *,
     values: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
     chunk_bytes: int = DEFAULT_CHUNK_BYTES,
     backend: str = "eager",
     block_evaluations: int = DEFAULT_BLOCK_EVALUATIONS,
@@ -83,7 +84,18 @@ def score_rigid_motions(
     ``"nearest"`` or ``"trilinear"`` (differentiable in R and t); conventions in the module
     docstring. ``chunk_bytes`` bounds the memory of intermediates; ``backend`` is
     ``"eager"`` or ``"compiled"`` (nearest only; trilinear always runs eagerly).
+
+    A batch of B regions, each with its own K candidates, is scored in one call: points
+    (B, V, 3) with ``mask`` (B, V) bool (False: padding, whatever its value, NaN included)
+    or a list of B tensors (V_b, 3); R (B, K, 3, 3), t (B, K, 3); weights and values (B, V)
+    (with a list: lists of (V_b,) tensors). Returns (B, K), each row what the region alone
+    would get (up to summation order); it runs eagerly, B x K x max V evaluations.
     """
+    if isinstance(points, (list, tuple)) or (isinstance(points, torch.Tensor) and points.ndim == 3):
+        return _score_regions(points, R, t, occupancy, origin, voxel_size, mode, weights, values, mask,
+                              int(chunk_bytes), int(block_evaluations))
+    if mask is not None:
+        raise ShapeError(f"mask: only for a batch of regions, points (B, V, 3); got points {tuple(points.shape)}")
     check_shape("points", points, ("V", 3))
     check_shape("R", R, ("K", 3, 3))
     check_shape("t", t, ("K", 3))
@@ -294,6 +306,131 @@ class ScoredRegion:
             s = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
             out.append(self._reduce(s.reshape(-1, self.count)))
         return torch.cat(out)
+
+
+def _score_regions(points, R, t, occupancy, origin, voxel_size, mode, weights, values, mask, chunk_bytes,
+                   block_evaluations) -> torch.Tensor:
+    """``score_rigid_motions`` of a batch of regions: padded to (B, V), scored as B x K (region, candidate) pairs."""
+    if mode not in MODES:
+        raise ConfigError(f"mode: expected one of {MODES}, got {mode!r}")
+    if chunk_bytes < 1 or block_evaluations < 1:
+        raise ConfigError(f"chunk_bytes and block_evaluations: expected >= 1, got {chunk_bytes}, {block_evaluations}")
+    P, valid, W, Val = _padded_regions(points, weights, values, mask)
+    B, V = valid.shape
+    check_shape("R", R, (B, "K", 3, 3))
+    check_shape("t", t, (B, "K", 3))
+    if R.shape[1] != t.shape[1]:
+        raise ShapeError(f"R (B, K, 3, 3) and t (B, K, 3) need the same K, got {tuple(R.shape)} and {tuple(t.shape)}")
+    check_finite("R", R)
+    check_finite("t", t)
+    origin = torch.as_tensor(origin, dtype=P.dtype, device=P.device)
+    check_shape("origin", origin, (3,))
+    tg = OccupancyTarget(occupancy, origin, voxel_size, dtype=P.dtype)
+    dtype, device = tg.dtype, tg.device
+    P, valid, W = P.to(device=device, dtype=dtype), valid.to(device), W.to(device=device, dtype=dtype)
+    Val = None if Val is None else Val.to(device=device, dtype=dtype)
+    R, t = R.to(device=device, dtype=dtype), t.to(device=device, dtype=dtype)
+    K = R.shape[1]
+    if B * K == 0 or V == 0:
+        return torch.zeros(B, K, device=device, dtype=dtype) + 0 * (R.sum() + t.sum())
+    count = valid.sum(1, keepdim=True)  # (B, 1)
+    centroid = (P * valid[..., None]).sum(1) / count.clamp_min(1)  # (B, 3)
+    d = torch.where(valid[..., None], (P - centroid[:, None]) / tg.voxel_size, 0)  # (B, V, 3) voxel units
+    H = torch.cat([d.transpose(1, 2), torch.ones(B, 1, V, device=device, dtype=dtype)], 1)  # (B, 4, V)
+    total = W.sum(1, keepdim=True)
+    unit = W / total.clamp_min(torch.finfo(dtype).tiny)  # (B, V)
+    offset = 1.0 if mode == "trilinear" else 1.5  # padding; + 1/2 so that floor after clamping rounds half up
+    if mode == "nearest":
+        R, t = R.detach(), t.detach()
+    b = (R @ centroid[:, None, :, None]).squeeze(-1) + t  # (B, K, 3)
+    A = torch.cat([R, ((b - tg.origin) / tg.voxel_size + offset)[..., None]], -1).reshape(B * K, 3, 4)
+    region = torch.arange(B, device=device).repeat_interleave(K)  # (B K,) region of each pair
+    size = torch.tensor(tg.shape, device=device, dtype=dtype) + 2
+    if mode == "trilinear":
+        A = A * (2 / (size - 1)).view(1, 3, 1)  # normalised (align_corners=True) coordinates + 1
+        volume = tg.padded[None, None]  # (1, 1, X+2, Y+2, Z+2): X, Y, Z are D, H, W
+        c = max(1, chunk_bytes // (V * _TRILINEAR_BYTES))
+    else:
+        hi = (size - 1).view(3, 1)
+        strides = torch.tensor([tg.strides], device=device, dtype=dtype)  # (1, 3)
+        elem = torch.finfo(dtype).bits // 8
+        c = max(1, min(block_evaluations // V, chunk_bytes // (V * (8 * elem + 8))))
+    out = []
+    for a, r in zip(A.split(c), region.split(c)):
+        q = torch.matmul(a, H[r])  # (c, 3, V)
+        if mode == "trilinear":
+            grid = (q - 1).flip(-2).transpose(-1, -2).reshape(1, 1, 1, -1, 3)  # (z, y, x) order
+            sampled = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+            sampled = sampled.reshape(-1, V)
+        else:
+            q = torch.minimum(q.clamp_min(0), hi).floor()
+            sampled = tg.table[torch.matmul(strides, q).squeeze(-2).long()]  # (c, V)
+        if Val is None:
+            out.append((sampled * unit[r]).sum(-1))
+        else:
+            out.append(1 - ((sampled - Val[r]).square() * unit[r]).sum(-1))
+    return torch.cat(out).reshape(B, K) * (total > 0)
+
+
+def _padded_regions(points, weights, values, mask):
+    """Regions as points (B, V, 3) zero where padded, valid (B, V), weights (B, V) zero where padded, values."""
+    if isinstance(points, (list, tuple)):
+        if mask is not None:
+            raise ShapeError("mask: not with a list of regions (each tensor holds its valid points), got a mask")
+        for b, p in enumerate(points):
+            check_shape(f"points[{b}]", p, ("V", 3))
+        if not points:
+            raise ShapeError("points: expected at least one region, got an empty list")
+        dtype, device = points[0].dtype, points[0].device
+        V = max(p.shape[0] for p in points)
+        P = torch.zeros(len(points), V, 3, dtype=dtype, device=device)
+        valid = torch.zeros(len(points), V, dtype=torch.bool, device=device)
+        for b, p in enumerate(points):
+            P[b, :p.shape[0]] = p.to(device=device, dtype=dtype)
+            valid[b, :p.shape[0]] = True
+        extras = []
+        for name, given in (("weights", weights), ("values", values)):
+            if given is None:
+                extras.append(None)
+                continue
+            if not isinstance(given, (list, tuple)) or len(given) != len(points):
+                raise ShapeError(f"{name}: expected a list of {len(points)} tensors (V_b,) with a list of regions, "
+                                 f"got {type(given).__name__}")
+            padded = torch.zeros(len(points), V, dtype=dtype, device=device)
+            for b, (g, p) in enumerate(zip(given, points)):
+                check_shape(f"{name}[{b}]", g, (p.shape[0],))
+                padded[b, :p.shape[0]] = g.to(device=device, dtype=dtype)
+            extras.append(padded)
+        weights, values = extras
+    else:
+        check_shape("points", points, ("B", "V", 3))
+        B, V = points.shape[:2]
+        if mask is None:
+            valid = torch.ones(B, V, dtype=torch.bool, device=points.device)
+        else:
+            check_shape("mask", mask, (B, V))
+            if mask.dtype != torch.bool:
+                raise ShapeError(f"mask: expected dtype bool, got {mask.dtype}")
+            valid = mask.to(points.device)
+        P = torch.where(valid[..., None], points, 0)
+        for name, given in (("weights", weights), ("values", values)):
+            if given is not None:
+                check_shape(name, given, (B, V))
+        weights = None if weights is None else torch.where(valid, weights.to(P), 0)
+        values = None if values is None else torch.where(valid, values.to(P), 0)
+    if not P.is_floating_point():
+        raise ShapeError(f"points: expected a floating dtype, got {P.dtype}")
+    check_finite("points", P)
+    W = valid.to(P.dtype) if weights is None else weights * valid
+    check_finite("weights", W)
+    if bool((W < 0).any()):
+        raise ShapeError(f"weights: expected non-negative values, got minimum {float(W.min())}")
+    if values is not None:
+        check_finite("values", values)
+        if bool((values < 0).any() or (values > 1).any()):
+            raise ShapeError(f"values: expected values in [0, 1], got range [{float(values.min())}, "
+                             f"{float(values.max())}]")
+    return P, valid, W, values
 
 
 def _nearest_kernel(A, D, w, v, table, hi, strides):

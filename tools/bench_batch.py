@@ -36,6 +36,7 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--preset", default="arm")
     p.add_argument("--frames", type=int, default=None, help="frames per scene (default: the preset's)")
+    p.add_argument("--voxel-size", type=float, default=None, help="hull.voxel_size (default: the preset's)")
     p.add_argument("--quick", action="store_true", help="only the arrays, render.png and report.html per run")
     a = p.parse_args()
     import ray
@@ -47,9 +48,10 @@ def main() -> None:
         for seed in range(a.scenes):
             syn = make_scene(a.preset, "small", seed=seed, frames=a.frames)
             scenes.append(syn.write(root / "scenes" / f"{a.preset}_{seed:03d}"))
-        config = load(None, [f"hull.voxel_size={syn.voxel_size}", *(QUICK if a.quick else [])])
+        voxel = a.voxel_size or syn.voxel_size
+        config = load(None, [f"hull.voxel_size={voxel}", *(QUICK if a.quick else [])])
         print(f"torch {torch.__version__}, ray {ray.__version__}; {a.scenes} scenes {a.preset} small, "
-              f"{syn.scene.frames} frames, voxel {syn.voxel_size} m, outputs {'quick' if a.quick else 'all'}; "
+              f"{syn.scene.frames} frames, voxel {voxel} m, outputs {'quick' if a.quick else 'all'}; "
               f"1 torch thread per scene")
 
         t0 = time.perf_counter()

@@ -50,7 +50,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="override one setting for every scene, e.g. --set hull.voxel_size=0.02 (repeatable)")
     p.add_argument("--ray-address", help="an existing Ray cluster, e.g. ray://head:10001 or auto; default: a local "
                                          "Ray runtime sized to this machine's cores")
-    p.add_argument("--cpus-per-run", type=float, default=1, help="CPUs Ray reserves for one scene; torch gets as "
+    p.add_argument("--cpus-per-run", type=float, default=1, help="CPUs Ray reserves for one scene; its torch gets as "
                                                                  "many threads (default 1)")
     p.add_argument("--gpus-per-run", type=float, default=0, help="GPUs Ray reserves for one scene (fractions "
                                                                  "share one); use with --set device=cuda")
@@ -165,6 +165,9 @@ def run_batch(scenes: list[Path], runs: Path, config, *, ray_address: str | None
             todo.append((scene, fp))
     bar = tqdm(total=len(scenes), initial=len(rows), desc="scenes", unit="scene", disable=quiet, file=sys.stderr)
     ray = _import_ray() if use_ray and todo else None
+    if use_ray and todo and ray is None and not quiet:
+        print("torchseg.batch: Ray is not installed (pip install torchseg[ray]): the scenes run one after another",
+              file=sys.stderr)
     interrupted = False
     try:
         if ray is None:

@@ -215,3 +215,24 @@ def test_scene_discovery(scenes, tmp_path, capsys):
     assert batch.main([str(tmp_path / "empty"), "--out", str(tmp_path / "r"), "--quiet"]) == 2
     assert "found none" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def test_interrupt_on_ray_cancels_the_running_scenes(ray_runtime, scenes, tmp_path, monkeypatch):
+    # last in the module: the cancelled tasks may cost the runtime its warm workers
+    real, calls = ray_runtime.wait, []
+
+    def interrupted_at_the_first_wait(*args, **kwargs):  # Ctrl-C just after the scenes were sent off
+        calls.append(1)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ray_runtime, "wait", interrupted_at_the_first_wait)
+    runs = tmp_path / "runs"
+    assert batch.main([str(scenes / n) for n in SCENES] + ["--out", str(runs), *QUICK]) == 130
+    rows = _summary(runs)
+    assert sum(r["status"] == "interrupted" for r in rows.values()) >= 2
+    for name, row in rows.items():
+        if (runs / name).exists():  # a scene that finished before its cancel arrived: complete
+            assert row["status"] == "done" and (runs / name / "batch.json").is_file()
+    assert not [p for p in runs.iterdir() if p.name.startswith(".")]  # no half-written folder

@@ -31,6 +31,7 @@ SUMMARY_COLUMNS = ("scene", "status", "error", "segments", "joints", "ambiguous_
 #: done: run now; skipped: complete from an earlier batch of the same config; failed; interrupted: not finished
 STATUSES = ("done", "skipped", "failed", "interrupted")
 FINGERPRINT_FILE = "batch.json"
+_MAX_ERROR = 300
 
 #: report(scene name, stage): where a running scene is
 Report = Callable[[str, str], None]
@@ -64,21 +65,21 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     from . import config as config_module
-    from .errors import TorchsegError
+    from .errors import ConfigError, TorchsegError
 
     try:
         config = config_module.load(args.config, args.overrides)
         scenes = find_scenes(args.scenes)
         if args.cpus_per_run <= 0 or args.gpus_per_run < 0:
-            raise TorchsegError(f"--cpus-per-run must be > 0 and --gpus-per-run >= 0, got {args.cpus_per_run} "
-                                f"and {args.gpus_per_run}")
+            raise ConfigError(f"--cpus-per-run: expected > 0 and --gpus-per-run: expected >= 0, got "
+                              f"{args.cpus_per_run} and {args.gpus_per_run}")
         args.out.mkdir(parents=True, exist_ok=True)
+        rows, interrupted = run_batch(scenes, args.out, config, ray_address=args.ray_address,
+                                      cpus_per_run=args.cpus_per_run, gpus_per_run=args.gpus_per_run,
+                                      use_ray=not args.no_ray, overwrite=args.overwrite, quiet=args.quiet)
     except (TorchsegError, FileNotFoundError, NotADirectoryError, FileExistsError) as e:
         print(f"torchseg.batch: error: {e}", file=sys.stderr)
         return 2
-    rows, interrupted = run_batch(scenes, args.out, config, ray_address=args.ray_address,
-                                  cpus_per_run=args.cpus_per_run, gpus_per_run=args.gpus_per_run,
-                                  use_ray=not args.no_ray, overwrite=args.overwrite, quiet=args.quiet)
     write_summary(rows, args.out / "summary.csv")
     write_index(rows, args.out / "index.html")
     counts = {s: sum(r["status"] == s for r in rows) for s in STATUSES}
@@ -157,7 +158,11 @@ def run_batch(scenes: list[Path], runs: Path, config, *, ray_address: str | None
     rows: dict[str, dict] = {}
     todo = []
     for scene in scenes:
-        fp = fingerprint(scene, config)
+        try:
+            fp = fingerprint(scene, config)
+        except OSError as error:
+            rows[scene.name] = {"scene": scene.name, "status": "failed", "error": one_line(error)}
+            continue
         previous = _read_fingerprint(runs / scene.name)
         if previous is not None and previous.get("fingerprint") == fp["fingerprint"]:
             rows[scene.name] = {**previous["summary"], "status": "skipped"}
@@ -187,22 +192,29 @@ def run_one(scene_dir: Path, runs: Path, config, fp: dict, overwrite: bool = Fal
             report: Report | None = None) -> dict:
     """One batch task: segment ``scene_dir`` into ``runs/<folder name>``; returns its summary row.
 
+    ``fp`` is the scene's ``fingerprint``, stored with the row in the run folder's
+    ``batch.json`` once the folder is complete.
+
     Any error becomes a ``failed`` row with its one-line message; a KeyboardInterrupt passes
     (the run folder writer has then left nothing behind).
     """
     name = scene_dir.name
     report = report or (lambda scene, stage: None)
+    row: dict = {}
+
+    def stamp(folder: Path, done) -> None:  # inside the run folder before it is renamed: complete means stamped
+        row.update(summary_row(name, done))
+        (folder / FINGERPRINT_FILE).write_text(json.dumps({**fp, "summary": row}, indent=1))
+
     t0 = time.perf_counter()
     try:
         scene, truth = load_scene(scene_dir)
-        done = segment_scene(scene, truth, config, runs / name, overwrite=overwrite,
-                             progress=lambda stage, n, total: report(name, f"{stage} {n}/{total}"),
-                             output_progress=lambda part: report(name, part))
+        segment_scene(scene, truth, config, runs / name, overwrite=overwrite,
+                      progress=lambda stage, n, total: report(name, f"{stage} {n}/{total}"),
+                      output_progress=lambda part: report(name, part), extra=stamp)
     except Exception as error:  # noqa: BLE001 - one scene's failure of any kind must not stop the batch
         return {"scene": name, "status": "failed", "error": one_line(error),
                 "seconds": round(time.perf_counter() - t0, 2)}
-    row = summary_row(name, done)
-    _write_json_atomic(runs / name / FINGERPRINT_FILE, {**fp, "summary": row})
     return row
 
 
@@ -232,6 +244,8 @@ def one_line(error: BaseException) -> str:
     text = " ".join(str(error).split())
     if isinstance(error, TorchsegError | FileExistsError):
         return text
+    if len(text) > _MAX_ERROR:  # a foreign error may carry a whole traceback (Ray's do)
+        text = text[:_MAX_ERROR] + " ..."
     return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
@@ -291,8 +305,13 @@ def _run_here(todo, runs, config, overwrite, rows, bar) -> None:
 def _run_on_ray(ray, todo, runs, config, overwrite, rows, bar, address, cpus, gpus) -> None:
     started = not ray.is_initialized()
     if started:
+        from .errors import ConfigError
+
         local = {} if address else {"num_cpus": os.cpu_count()}
-        ray.init(address=address, include_dashboard=False, logging_level="warning", **local)
+        try:
+            ray.init(address=address, include_dashboard=False, logging_level="warning", **local)
+        except Exception as error:  # noqa: BLE001 - whatever Ray raises, the answer is one line
+            raise ConfigError(f"--ray-address {address or '(local)'}: Ray did not start: {one_line(error)}") from None
     pending: dict = {}
     try:
         board = ray.remote(_StageBoard).options(num_cpus=0).remote()
@@ -306,7 +325,7 @@ def _run_on_ray(ray, todo, runs, config, overwrite, rows, bar, address, cpus, gp
                 try:
                     row = ray.get(ref)
                 except Exception as error:  # noqa: BLE001 - a worker that died fails its scene only
-                    row = {"scene": name, "status": "failed", "error": one_line(error).splitlines()[0]}
+                    row = {"scene": name, "status": "failed", "error": one_line(error)}
                 rows[name] = row
                 _finished(bar, row)
             stages = ray.get(board.stages.remote())
@@ -314,7 +333,12 @@ def _run_on_ray(ray, todo, runs, config, overwrite, rows, bar, address, cpus, gp
     except KeyboardInterrupt:
         for ref in pending:
             ray.cancel(ref)  # a KeyboardInterrupt in the task: the run folder writer removes its temporary folder
-        ray.wait(list(pending), num_returns=len(pending), timeout=20)
+        ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=20)
+        for ref in ready:  # a scene that finished before its cancel arrived keeps its row
+            try:
+                rows[pending[ref]] = ray.get(ref)
+            except Exception:  # noqa: BLE001 - cancelled: the row says interrupted
+                continue
         for name in pending.values():  # a task killed harder than that may leave its hidden folder
             for tmp in runs.glob(f".{name}.*.tmp"):
                 shutil.rmtree(tmp, ignore_errors=True)
@@ -365,12 +389,6 @@ def _read_fingerprint(run: Path) -> dict | None:
     except (OSError, ValueError):
         return None
     return data if isinstance(data, dict) and isinstance(data.get("summary"), dict) else None
-
-
-def _write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

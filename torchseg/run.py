@@ -2,7 +2,8 @@
 
 Without ``--scene`` the ``arm`` preset (the original experiment) is generated and the
 run is written to ``runs/arm``. Exit codes: 0 success, 2 bad input (one line on stderr),
-130 interrupted; a failed run leaves no run folder behind.
+130 interrupted; a failed run leaves no run folder behind. ``load_scene`` and
+``segment_scene`` are what one run does, shared with ``python -m torchseg.batch``.
 """
 
 from __future__ import annotations
@@ -110,12 +111,14 @@ def load_scene(scene_dir: str | Path) -> tuple[Scene, GroundTruth | None]:
 
 def segment_scene(scene: Scene, truth: GroundTruth | None, config: Config, out: str | Path, *,
                   overwrite: bool = False, progress: Progress | None = None,
-                  output_progress: Callable[[str], None] | None = None) -> SceneRun:
+                  output_progress: Callable[[str], None] | None = None,
+                  extra: Callable[[Path, SceneRun], None] | None = None) -> SceneRun:
     """Run the pipeline on ``scene``, score it against ``truth`` and write the run folder ``out`` atomically.
 
     What ``python -m torchseg.run`` and every task of ``python -m torchseg.batch`` do. An
     existing ``out`` is refused (FileExistsError) before any work unless ``overwrite``;
-    ``progress(stage, done, total)`` follows the pipeline, ``output_progress(part)`` the writing.
+    ``progress(stage, done, total)`` follows the pipeline, ``output_progress(part)`` the writing;
+    ``extra(folder, run)`` may add files to the complete folder before it is renamed into place.
     """
     import torch
 
@@ -131,7 +134,9 @@ def segment_scene(scene: Scene, truth: GroundTruth | None, config: Config, out: 
     t0 = time.perf_counter()
     result = pipeline.run(scene, config, progress=progress)
     accuracy = score_run(result, truth) if truth is not None else None
-    write_run(result, out, overwrite=overwrite, accuracy=accuracy, progress=output_progress)
+    add = None if extra is None else lambda folder: extra(folder, SceneRun(result, accuracy, out,
+                                                                           time.perf_counter() - t0))
+    write_run(result, out, overwrite=overwrite, accuracy=accuracy, progress=output_progress, extra=add)
     return SceneRun(result, accuracy, out, time.perf_counter() - t0)
 
 

@@ -32,14 +32,20 @@ def check_target(out: str | Path, overwrite: bool) -> Path:
 
 
 def write_run(result, out: str | Path, overwrite: bool = False, accuracy: dict | None = None,
-              progress: Callable[[str], None] | None = None) -> Path:
-    """Write ``result`` to the run folder ``out``; returns its path."""
+              progress: Callable[[str], None] | None = None, extra: Callable[[Path], None] | None = None) -> Path:
+    """Write ``result`` to the run folder ``out``; returns its path.
+
+    ``extra(folder)``, when given, may add files to the complete temporary folder before
+    it is renamed into place (the batch's ``batch.json``).
+    """
     out = check_target(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
     progress = progress or (lambda what: None)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
         _write_all(result, tmp, accuracy, progress)
+        if extra is not None:
+            extra(tmp)
         _move_into_place(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

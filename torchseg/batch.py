@@ -80,6 +80,9 @@ def main(argv=None) -> int:
     except (TorchsegError, FileNotFoundError, NotADirectoryError, FileExistsError) as e:
         print(f"torchseg.batch: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # before any scene ran
+        print("torchseg.batch: interrupted", file=sys.stderr)
+        return 130
     write_summary(rows, args.out / "summary.csv")
     write_index(rows, args.out / "index.html")
     counts = {s: sum(r["status"] == s for r in rows) for s in STATUSES}
@@ -156,25 +159,27 @@ def run_batch(scenes: list[Path], runs: Path, config, *, ray_address: str | None
     from tqdm import tqdm
 
     rows: dict[str, dict] = {}
-    todo = []
-    for scene in scenes:
-        try:
-            fp = fingerprint(scene, config)
-        except OSError as error:
-            rows[scene.name] = {"scene": scene.name, "status": "failed", "error": one_line(error)}
-            continue
-        previous = _read_fingerprint(runs / scene.name)
-        if previous is not None and previous.get("fingerprint") == fp["fingerprint"]:
-            rows[scene.name] = {**previous["summary"], "status": "skipped"}
-        else:
-            todo.append((scene, fp))
-    bar = tqdm(total=len(scenes), initial=len(rows), desc="scenes", unit="scene", disable=quiet, file=sys.stderr)
-    ray = _import_ray() if use_ray and todo else None
-    if use_ray and todo and ray is None and not quiet:
-        print("torchseg.batch: Ray is not installed (pip install torchseg[ray]): the scenes run one after another",
-              file=sys.stderr)
+    bar = tqdm(total=len(scenes), desc="scenes", unit="scene", disable=quiet, file=sys.stderr)
     interrupted = False
     try:
+        todo = []
+        for scene in scenes:
+            try:
+                fp = fingerprint(scene, config)
+            except OSError as error:
+                rows[scene.name] = {"scene": scene.name, "status": "failed", "error": one_line(error)}
+                _finished(bar, rows[scene.name])
+                continue
+            previous = _read_fingerprint(runs / scene.name)
+            if previous is not None and previous.get("fingerprint") == fp["fingerprint"]:
+                rows[scene.name] = {**previous["summary"], "status": "skipped"}
+                bar.update(1)
+            else:
+                todo.append((scene, fp))
+        ray = _import_ray() if use_ray and todo else None
+        if use_ray and todo and ray is None and not quiet:
+            bar.write("torchseg.batch: Ray is not installed (pip install torchseg[ray]): the scenes run one after "
+                      "another", file=sys.stderr)
         if ray is None:
             _run_here(todo, runs, config, overwrite, rows, bar)
         else:

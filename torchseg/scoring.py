@@ -343,33 +343,45 @@ def _score_regions(points, R, t, occupancy, origin, voxel_size, mode, weights, v
     if mode == "nearest":
         R, t = R.detach(), t.detach()
     b = (R @ centroid[:, None, :, None]).squeeze(-1) + t  # (B, K, 3)
-    A = torch.cat([R, ((b - tg.origin) / tg.voxel_size + offset)[..., None]], -1).reshape(B * K, 3, 4)
-    region = torch.arange(B, device=device).repeat_interleave(K)  # (B K,) region of each pair
+    A = torch.cat([R, ((b - tg.origin) / tg.voxel_size + offset)[..., None]], -1)  # (B, K, 3, 4)
     size = torch.tensor(tg.shape, device=device, dtype=dtype) + 2
     if mode == "trilinear":
-        A = A * (2 / (size - 1)).view(1, 3, 1)  # normalised (align_corners=True) coordinates + 1
+        A = A * (2 / (size - 1)).view(3, 1)  # normalised (align_corners=True) coordinates + 1
         volume = tg.padded[None, None]  # (1, 1, X+2, Y+2, Z+2): X, Y, Z are D, H, W
-        c = max(1, chunk_bytes // (V * _TRILINEAR_BYTES))
+        budget = max(1, chunk_bytes // _TRILINEAR_BYTES)
     else:
         hi = (size - 1).view(3, 1)
-        strides = torch.tensor([tg.strides], device=device, dtype=dtype)  # (1, 3)
         elem = torch.finfo(dtype).bits // 8
-        c = max(1, min(block_evaluations // V, chunk_bytes // (V * (8 * elem + 8))))
-    out = []
-    for a, r in zip(A.split(c), region.split(c)):
-        q = torch.matmul(a, H[r])  # (c, 3, V)
-        if mode == "trilinear":
-            grid = (q - 1).flip(-2).transpose(-1, -2).reshape(1, 1, 1, -1, 3)  # (z, y, x) order
-            sampled = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-            sampled = sampled.reshape(-1, V)
-        else:
-            q = torch.minimum(q.clamp_min(0), hi).floor()
-            sampled = tg.table[torch.matmul(strides, q).squeeze(-2).long()]  # (c, V)
-        if Val is None:
-            out.append((sampled * unit[r]).sum(-1))
-        else:
-            out.append(1 - ((sampled - Val[r]).square() * unit[r]).sum(-1))
-    return torch.cat(out).reshape(B, K) * (total > 0)
+        budget = max(1, min(block_evaluations, chunk_bytes // (4 * elem + 8)))
+    # blocks of whole regions (one batched matmul of (K 3, 4) @ (4, V) each), or of one
+    # region's candidates when a region alone is over the budget
+    regions = max(1, budget // (K * V))
+    kc = K if regions > 1 or K * V <= budget else max(1, budget // V)
+    rows = []
+    for b0 in range(0, B, regions):
+        Hb, wb = H[b0:b0 + regions], unit[b0:b0 + regions, :, None]  # (r, 4, V), (r, V, 1)
+        vb = None if Val is None else Val[b0:b0 + regions, None]  # (r, 1, V)
+        parts = []
+        for k0 in range(0, K, kc):
+            a = A[b0:b0 + regions, k0:k0 + kc]  # (r, c, 3, 4)
+            r, c = a.shape[:2]
+            q = torch.bmm(a.reshape(r, c * 3, 4), Hb).view(r, c, 3, V)
+            if mode == "trilinear":
+                grid = (q - 1).flip(-2).transpose(-1, -2).reshape(1, 1, 1, -1, 3)  # (z, y, x) order
+                sampled = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+                sampled = sampled.view(r, c, V)
+            else:
+                q = torch.minimum(q.clamp_min(0), hi).floor()
+                flat = q[:, :, 0] * tg.strides[0] + q[:, :, 1] * tg.strides[1] + q[:, :, 2]  # (r, c, V)
+                sampled = tg.table[flat.long()]
+            if vb is not None:
+                sampled = (sampled - vb).square()
+            parts.append(torch.bmm(sampled, wb).squeeze(-1))  # (r, c)
+        rows.append(torch.cat(parts, 1))
+    scores = torch.cat(rows)
+    if Val is not None:
+        scores = 1 - scores
+    return scores * (total > 0)
 
 
 def _padded_regions(points, weights, values, mask):

@@ -134,7 +134,8 @@ def test_second_batch_recomputes_nothing(ray_runs, scenes):
     assert float(rows["arm_a"]["seconds"]) > 0 and int(rows["arm_a"]["segments"]) == 2  # from batch.json
 
 
-def test_without_ray_the_same_outputs_one_after_another(scenes, references, ray_runs, tmp_path, monkeypatch):
+def test_without_ray_the_same_outputs_one_after_another(scenes, references, ray_runs, tmp_path, monkeypatch,
+                                                         capsys):
     monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
     assert batch._import_ray() is None
     runs = tmp_path / "runs"
@@ -146,6 +147,8 @@ def test_without_ray_the_same_outputs_one_after_another(scenes, references, ray_
         assert {k: v for k, v in rows[name].items() if k not in ("seconds", "status")} == \
             {k: v for k, v in ray_rows[name].items() if k not in ("seconds", "status")}
     assert [rows[n]["status"] for n in SCENES] == ["done", "done", "done", "failed"]
+    assert batch.main([str(scenes), "--out", str(tmp_path / "other"), "--ray-address", "auto", *QUICK]) == 2
+    assert "Ray is not installed" in capsys.readouterr().err and not (tmp_path / "other" / "summary.csv").exists()
 
 
 def test_interrupt_leaves_complete_run_folders_and_resumes(scenes, tmp_path, monkeypatch):

@@ -177,6 +177,10 @@ def run_batch(scenes: list[Path], runs: Path, config, *, ray_address: str | None
             else:
                 todo.append((scene, fp))
         ray = _import_ray() if use_ray and todo else None
+        if ray is None and use_ray and todo and ray_address:
+            from .errors import ConfigError
+
+            raise ConfigError(f"--ray-address {ray_address}: Ray is not installed (pip install torchseg[ray])")
         if use_ray and todo and ray is None and not quiet:
             bar.write("torchseg.batch: Ray is not installed (pip install torchseg[ray]): the scenes run one after "
                       "another", file=sys.stderr)

@@ -143,7 +143,8 @@ def test_resolution_keeps_to_the_segments_that_claim_a_voxel():
 def test_resolution_config_is_validated():
     from torchseg.errors import ConfigError
 
-    for bad in ({"resolution_iterations": -1}, {"resolution_step": float("nan")}, {"resolution_smoothness": -0.1}):
+    for bad in ({"resolution_iterations": -1}, {"resolution_step": float("nan")}, {"resolution_smoothness": -0.1},
+                {"resolution_proximity": -1.0}, {"resolution_proximity_margin": float("inf")}):
         with pytest.raises(ConfigError, match="segmentation.resolution"):
             SegmentationConfig(**bad)
     for bad in ({"strict_share": -0.5}, {"placement_distance": float("inf")}, {"placement_ratio": 0.5}):
@@ -293,3 +294,27 @@ def test_refine_history_with_views_refines_the_point_segments_on_finer_hulls(mon
         assert state.segments[0].motions[f] is a_before[f]  # 3 points: fixed by them
         assert float((b.motions[f].t - b_before[f].t)[2]) > 0.5e-3  # the finer refinement's motion, kept
         assert 0 < b.scores[f] <= 1 and b.scores[f] != 0.5
+
+
+def test_resolution_gives_what_the_motions_cannot_tell_apart_to_the_nearer_core():
+    """Both bars keep still, so no frame tells their voxels apart: the coverage term is flat, and the
+    proximity term gives each voxel well beyond the dead zone to the bar whose points are nearer."""
+    state, ref_hull, hulls, truth = _bars_state()
+    eye = torch.eye(3, dtype=torch.float64)
+    for f in state.folded[1:]:
+        state.hulls[f] = ref_hull
+        for seg in state.segments:
+            seg.motions[f] = RigidMotion(eye, torch.zeros(3, dtype=torch.float64))
+    state.masks[:] = True
+    config = SegmentationConfig()
+    g = segmentation._core_distances(state, config)  # (2, V) voxels
+    clear = (g[0] - g[1]).abs() > config.resolution_proximity_margin + 1
+    assert int(clear.sum()) > 20
+    nearer = torch.where(g[0] < g[1], 1, 2)
+    idx = state.hull_index
+    seg = segmentation.finish(state, hulls.shape[0], config)
+    resolved = seg.resolved[idx[:, 0], idx[:, 1], idx[:, 2]].long()
+    assert torch.equal(resolved[clear], nearer[clear])
+    # without the term those voxels are a coin toss: both bars explain them equally
+    flat = segmentation.finish(state, hulls.shape[0], SegmentationConfig(resolution_proximity=0.0))
+    assert float(flat.confidence[idx[:, 0], idx[:, 1], idx[:, 2]][clear].max()) < 0.05

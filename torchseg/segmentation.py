@@ -78,6 +78,11 @@ class SegmentationConfig:
     """step size of those iterations (in log-assignment per unit of coverage residual)"""
     resolution_smoothness: float = 0.1
     """weight of the resolution's smoothness term (neighbouring voxels alike), relative to the coverage term"""
+    resolution_proximity: float = 0.02
+    """weight of the resolution's proximity term: a voxel's cost of going to a segment grows by this much per voxel of
+    distance from that segment's core beyond the nearest core's (decides where the motions cannot)"""
+    resolution_proximity_margin: float = 4.0
+    """voxels: the proximity term's dead zone; a core at most this much farther than the nearest costs nothing"""
     strict_share: float = 0.7
     """a voxel two segments claim goes to those that move it well inside every frame: to at least this share of its
     reference fraction inside (hull fractions; without them: the nearest voxel occupied); 0: no tie-break"""
@@ -104,7 +109,8 @@ class SegmentationConfig:
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ConfigError(f"segmentation.{name}: expected an integer >= 0, got {v!r}")
         for name in ("seed_radius_voxels", "min_core_consistency", "new_segment_volume", "new_segment_fraction",
-                     "resolution_step", "resolution_smoothness", "strict_share", "placement_distance"):
+                     "resolution_step", "resolution_smoothness", "resolution_proximity",
+                     "resolution_proximity_margin", "strict_share", "placement_distance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
                 raise ConfigError(f"segmentation.{name}: expected a finite number >= 0, got {v!r}")
@@ -732,14 +738,19 @@ def _resolve(state, config) -> tuple[torch.Tensor, torch.Tensor]:
     q (S, V) over the segments allowed to take it (``_allowed``), minimising the convex
 
         E(q) = 1/(2T) sum_k |D_k(q) - H_k|^2  +  smoothness/2 sum_(u~v) |q_u - q_v|^2
+               +  proximity sum_(s,v) q_sv max(0, g_sv - min_s' g_s'v - margin)
 
     where D_k is the trilinear splat of every voxel, weighted by q, moved by its segments'
     motions to frame k, H_k the frame-k hull, and u~v face neighbours in the hull. A voxel
     given to the wrong segment lands where another segment already is and leaves a hole
     where it belongs, in every frame where the motions differ; near a joint, where both
     motions put it in the same place, the data term is flat and the smoothness term
-    extends the decided regions. Minimised by exponentiated gradient from the uniform
-    assignment; confidence is the margin of the top q over the runner-up.
+    extends the decided regions. The proximity term (g: the distance in voxels from a voxel to
+    each segment's core, ``_core_distances``) settles what neither decides: where a joint turns
+    about a segment's own axis or a symmetric part, the motions put a voxel in the same place
+    under either segment in every frame, and it goes to the nearer segment. Minimised by
+    exponentiated gradient from the uniform assignment; confidence is the margin of the top
+    q over the runner-up.
     """
     S, V = len(state.segments), state.hull_points.shape[0]
     dev = state.ref_hull.device
@@ -758,9 +769,14 @@ def _resolve(state, config) -> tuple[torch.Tensor, torch.Tensor]:
         coverage = CoverageFit(state.hull_points, motions, hulls, state.grid, seg_of, vox_of, config.chunk_bytes,
                                fixed=single)
     neighbours = _face_neighbours(state)
+    proximity = None
+    if config.resolution_proximity:
+        proximity = _proximity(state, config, seg_of, vox_of)
     for _ in range(config.resolution_iterations):
         q = log_q.exp()
         grad = coverage.gradient(q) if coverage is not None else torch.zeros_like(q)
+        if proximity is not None:
+            grad = grad + proximity
         if config.resolution_smoothness:
             dense = torch.zeros(S, V, dtype=q.dtype, device=dev).index_put_((seg_of, vox_of), q)
             grad += config.resolution_smoothness * _laplacian(dense, neighbours)[seg_of, vox_of]
@@ -769,6 +785,28 @@ def _resolve(state, config) -> tuple[torch.Tensor, torch.Tensor]:
     q = torch.zeros(S, V, dtype=log_q.dtype, device=dev).index_put_((seg_of, vox_of), log_q.exp())
     top = torch.topk(q, k=2, dim=0)
     return top.indices[0], (top.values[0] - top.values[1]).clamp(0, 1)
+
+
+def _proximity(state, config, seg_of: torch.Tensor, vox_of: torch.Tensor) -> torch.Tensor:
+    """(P,) the proximity term's gradient of each (segment, voxel) pair: ``resolution_proximity`` times
+    how much farther (voxels) that segment's core is than the nearest allowed core, less the dead zone
+    ``resolution_proximity_margin`` (near a joint both cores are about as far: the motions decide there)."""
+    V = state.hull_points.shape[0]
+    g = _core_distances(state, config)[seg_of, vox_of]  # (P,)
+    nearest = torch.full((V,), math.inf, dtype=g.dtype, device=g.device).scatter_reduce(0, vox_of, g, "amin")
+    return config.resolution_proximity * (g - nearest[vox_of] - config.resolution_proximity_margin).clamp_min(0)
+
+
+def _core_distances(state, config, chunk: int = 4096) -> torch.Tensor:
+    """(S, V): Euclidean distance (voxels) from every reference hull voxel to each segment's core."""
+    core = _cores(state, config)
+    pts = state.hull_points
+    out = torch.full(core.shape, math.inf, dtype=pts.dtype, device=pts.device)
+    for s in range(core.shape[0]):  # a loop over segments (S ~ 10); voxels stay batched
+        c = pts[core[s]]
+        if c.shape[0]:
+            out[s] = torch.cat([torch.cdist(p, c).min(1).values for p in pts.split(chunk)])
+    return out.clamp_max(1e3 * state.grid.voxel_size) / state.grid.voxel_size
 
 
 def _allowed(state, config) -> torch.Tensor:

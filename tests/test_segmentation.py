@@ -306,7 +306,7 @@ def test_resolution_gives_what_the_motions_cannot_tell_apart_to_the_nearer_core(
         for seg in state.segments:
             seg.motions[f] = RigidMotion(eye, torch.zeros(3, dtype=torch.float64))
     state.masks[:] = True
-    config = SegmentationConfig()
+    config = SegmentationConfig(resolution_proximity=0.02)
     g = segmentation._core_distances(state, config)  # (2, V) voxels
     clear = (g[0] - g[1]).abs() > config.resolution_proximity_margin + 1
     assert int(clear.sum()) > 20

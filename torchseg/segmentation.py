@@ -78,7 +78,7 @@ class SegmentationConfig:
     """step size of those iterations (in log-assignment per unit of coverage residual)"""
     resolution_smoothness: float = 0.1
     """weight of the resolution's smoothness term (neighbouring voxels alike), relative to the coverage term"""
-    resolution_proximity: float = 0.02
+    resolution_proximity: float = 0.0
     """weight of the resolution's proximity term: a voxel's cost of going to a segment grows by this much per voxel of
     distance from that segment's core beyond the nearest core's (decides where the motions cannot)"""
     resolution_proximity_margin: float = 4.0

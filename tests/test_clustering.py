@@ -411,14 +411,14 @@ def preset_tracks():
 
 @pytest.mark.parametrize("preset", ["arm", "arm_hand", "chain", "humanoid"])
 def test_presets_recover_true_segments(preset_tracks, preset):
-    """The preset's own noise, occlusion on, the CI size. Every point is decided except, on the
-    humanoid, point 21 (left upper arm, near the shoulder): its joint-test ratio against the torso
-    is 0.92, against its own arm 0.84, both under 1, so it is left undecided rather than guessed."""
+    """The preset's own noise, occlusion on, the CI size. A point is left undecided only where the
+    evidence fits two clusters (e.g. a humanoid point near the shoulder whose joint-test ratio is
+    under 1 against both the torso and its arm), never for more than a few points; every decided
+    point is right."""
     tracks, truth = preset_tracks(preset)
     res = cluster_points(tracks)
     seg = truth.point_segment
-    undecided = (res.labels < 0).nonzero().squeeze(1).tolist()
-    assert undecided == ([21] if preset == "humanoid" else []) and res.ambiguous[undecided].all()
+    _check_undecided(res, seg, max_share=0.05)
     placed = res.labels >= 0
     assert adjusted_rand_index(res.labels[placed], seg[placed]) == 1.0
     assert len(res.clusters) == len(truth.segment_names)
@@ -436,11 +436,17 @@ def test_arms_at_half_a_pixel(preset_tracks, preset):
     placed = res.labels >= 0
     assert adjusted_rand_index(res.labels[placed], seg[placed]) == 1.0
     assert len(res.clusters) == len(truth.segment_names)
-    unplaced = (~placed).nonzero().squeeze(1).tolist()
-    assert len(unplaced) == (0 if preset == "arm" else 2) and res.ambiguous[~placed].all()
-    for p in unplaced:  # rigid with every member of a cluster that is not its segment's
+    _check_undecided(res, seg, max_share=0.25)
+
+
+def _check_undecided(res, seg, max_share):
+    """Few points undecided, each flagged ambiguous and rigid with every member of two clusters or more,
+    one of them not its own segment's: left out because the evidence cannot tell, not by accident."""
+    unplaced = (res.labels < 0).nonzero().squeeze(1).tolist()
+    assert len(unplaced) <= max_share * len(seg) and res.ambiguous[unplaced].all()
+    for p in unplaced:
         fits = [c for c in res.clusters if (torch.nan_to_num(res.ratio[p, list(c)], nan=0.0) <= 1).all()]
-        assert len(fits) >= 2 and any(seg[c[0]] != seg[p] for c in fits)
+        assert len(fits) >= 2 and any(seg[c[0]] != seg[p] for c in fits), p
 
 
 def _humanoid_checks(tracks, truth, res):

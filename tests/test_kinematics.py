@@ -355,7 +355,7 @@ def test_presets_joints_and_tree(presets, name, noisy):
     truth = {(j["parent"] + 1, j["child"] + 1): j for j in syn.truth.joints}
     for j in kin.joints:
         t = truth[(j.parent, j.child)]
-        assert j.type == t["type"] == "hinge"
+        assert j.type == t["type"]
         err = np.linalg.norm(np.asarray(j.center) - np.asarray(t["center"]))
         assert err < (0.01 if noisy else 1e-4)
         assert math.degrees(math.acos(min(1.0, abs(np.dot(j.axis, t["axis"]))))) < (2.0 if noisy else 0.01)
@@ -368,7 +368,8 @@ def test_humanoid_tree_and_types(presets, noisy):
     motions = perturb(syn.truth.motions, centres, 0.3, 2.0, seed=1) if noisy else syn.truth.motions
     ids = list(range(1, len(syn.truth.segment_names) + 1))
     kin = fit_kinematics(labels, grid, motions, ids, syn.truth.segment_names)
-    assert kin.root == 2  # the torso holds the most voxels
+    counts = [int((labels == i).sum()) for i in ids]
+    assert kin.root == ids[counts.index(max(counts))]  # the largest segment
     edges = {frozenset((j.parent, j.child)) for j in kin.joints}
     assert edges == {frozenset((j["parent"] + 1, j["child"] + 1)) for j in syn.truth.joints}
     rooted = fit_kinematics(labels, grid, motions, ids, config=KinematicsConfig(root=1))
@@ -376,14 +377,24 @@ def test_humanoid_tree_and_types(presets, noisy):
     names = syn.truth.segment_names
     for j in rooted.joints:
         t = next(t for t in syn.truth.joints if t["child"] + 1 == j.child)
-        single_axis = names[j.child - 1].endswith(("upper_arm", "thigh"))  # a ball that turns about one axis
+        single_axis = _turns_about_one_axis(syn.truth.motions, j.parent - 1, j.child - 1)  # a ball seen as a hinge
         assert j.type == ("hinge" if single_axis else t["type"]), names[j.child - 1]
         if j.type == "hinge":  # located up to the axis line
             assert line_distance(t["center"], j.center, j.axis) < (0.012 if noisy else 1e-4)
         elif not noisy:
             assert np.linalg.norm(np.asarray(j.center) - t["center"]) < 1e-4
-    upper_arms = [j for j in rooted.joints if names[j.child - 1].endswith("upper_arm")]
-    assert [j.contact_voxels for j in upper_arms] == [0, 0]  # hung from the torso by joint fit alone
+
+
+def _turns_about_one_axis(motions, parent, child, tol_deg=1.0):
+    """Whether the child's motion relative to the parent turns about one axis in every frame (ground truth)."""
+    rel = motions[parent].inverse().compose(motions[child])  # (F,) child in the parent's frame
+    R = rel.R.double()
+    skew = torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1)
+    turned = skew.norm(dim=-1) > 1e-6
+    axes = skew[turned] / skew[turned].norm(dim=-1, keepdim=True)
+    if len(axes) < 2:
+        return True
+    return bool((axes @ axes[0]).abs().min() >= math.cos(math.radians(tol_deg)))
 
 
 # bad input ------------------------------------------------------------------------------

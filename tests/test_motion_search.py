@@ -177,7 +177,7 @@ def test_toy_from_the_middle_frame_and_without_a_shell(toy):
     motions, _ = track_motions(points[2, :2], points[:, :2], region, hulls, TOY_GRID, 2, None, TOY_CONFIG)
     expected = truth.compose(truth[2].inverse())  # frame_k_from_frame_2
     rot, trans = motion_error(motions, expected, region.mean(0))
-    assert float(rot[2]) == 0 and float(rot.max()) < 1 * DEG and float(trans.max()) < 5e-3
+    assert float(rot[2]) < 1e-6 and float(rot.max()) < 1 * DEG and float(trans.max()) < 5e-3
     # without the reference hull only the region itself is scored
     m, score = estimate_motion(points[2, :2], points[3, :2], region, hulls[3], TOY_GRID, motions[2], TOY_CONFIG)
     rot, _ = motion_error(m, expected[3], region.mean(0))
@@ -196,10 +196,11 @@ def test_refine_motion_improves_a_perturbed_motion(toy):
         rot, trans = motion_error(m, truth[3], region.mean(0))
         assert float(rot) < min(0.5 * DEG, float(before[0]) / 4) and float(trans) < 2e-3
         assert score > 0.95
-    # with three or more points the motion is theirs already
-    m, _ = refine_motion(region, hulls[3], TOY_GRID, truth[3], TOY_CONFIG, ref_hull=hulls[0],
+    # with three or more points the motion is theirs (the caller's Kabsch fit): the volume does not move it
+    m, _ = refine_motion(region, hulls[3], TOY_GRID, start, TOY_CONFIG, ref_hull=hulls[0],
                          ref_points=points[0], cur_points=points[3])
-    torch.testing.assert_close(m.R, truth[3].R)
+    rot, trans = motion_error(m, start, region.mean(0))
+    assert float(rot) < 1e-6 and float(trans) < 1e-9 and float(before[0]) > 1 * DEG
 
 
 def test_three_points_with_one_wrong_are_resolved_by_the_region(toy):

@@ -233,14 +233,22 @@ def test_overlays_agree_with_the_silhouettes(arm, tmp_path):
     assert np.abs(picture[v, u] - expected).max() <= 1
 
 
-def _slow_project(cameras, labels, grid, config):
-    """Reference z-buffer: a Python loop over voxels and pixels of each camera."""
+def _slow_project(cameras, labels, grid, config, px_tol=1e-3, depth_tol=1e-5):
+    """Reference z-buffer: a Python loop over voxels and pixels of each camera, in float64.
+
+    Also returns where the answer is a near-tie (C, H, W) bool, which the fast float32 path may
+    settle either way: a footprint edge or a pixel rounding within ``px_tol`` pixels, or two
+    labels in front within ``depth_tol`` relative depth (the fast key quantises depths); a seam
+    filled from such a pixel is one too.
+    """
     H, W = cameras.image_size
     out = np.full((len(cameras), H, W), -1)
-    best = np.full((len(cameras), H, W, 2), np.inf)
+    tie = np.zeros((len(cameras), H, W), dtype=bool)
     for c in range(len(cameras)):
         w, h = cameras.resolution[c]
         f = float(cameras.K[c, [0, 1], [0, 1]].abs().max())
+        sure = {}  # pixel -> [(depth, code)] of the voxels that surely cover it
+        maybe = {}  # pixel -> [(depth, code)] of those on the edge of covering it
         for i, j, k in labels.ne(-1).nonzero().tolist():
             near = [(i + d * (a == 0), j + d * (a == 1), k + d * (a == 2)) for a in range(3) for d in (-1, 1)]
             inside = all(0 <= p < n for q in near for p, n in zip(q, labels.shape, strict=True))
@@ -253,24 +261,38 @@ def _slow_project(cameras, labels, grid, config):
                 continue
             half = min(0.5 * config.footprint_scale * grid.voxel_size * f / d, config.max_footprint_px)
             code = int(labels[i, j, k]) + 2
+            rounding = min(abs(abs(u - math.floor(u)) - 0.5), abs(abs(v - math.floor(v)) - 0.5)) < px_tol
             for y in range(h):
                 for x in range(w):
+                    gap = max(abs(x - u), abs(y - v))
                     own = x == round(u) and y == round(v)
-                    if (max(abs(x - u), abs(y - v)) <= half or own) and (d, code) < tuple(best[c, y, x]):
-                        best[c, y, x] = (d, code)
+                    edge = abs(gap - half) < px_tol or (rounding and gap < 1.5)
+                    if edge:
+                        maybe.setdefault((y, x), []).append((d, code))
+                    elif gap <= half or own:
+                        sure.setdefault((y, x), []).append((d, code))
+        best = np.full((h, w, 2), np.inf)
+        for (y, x), cands in sure.items():
+            best[y, x] = min(cands)
+            rivals = [d for d, code in cands if code != best[y, x, 1]]
+            tie[c, y, x] = any(d <= best[y, x, 0] * (1 + depth_tol) for d in rivals)
+        for (y, x), cands in maybe.items():
+            tie[c, y, x] |= any(d <= best[y, x, 0] * (1 + depth_tol) for d, _ in cands)
         for _ in range(2):  # seams: an empty pixel between two set ones takes the front-most of them
-            old = best[c].copy()
+            old, old_tie = best.copy(), tie[c, :h, :w].copy()
             for y in range(h):
                 for x in range(w):
                     if np.isfinite(old[y, x, 0]):
                         continue
                     pairs = [((y, x - 1), (y, x + 1)), ((y - 1, x), (y + 1, x))]
                     for a, b in pairs:
-                        if all(0 <= p[0] < h and 0 <= p[1] < w and np.isfinite(old[p][0]) for p in (a, b)):
-                            best[c, y, x] = min(tuple(best[c, y, x]), tuple(old[a]), tuple(old[b]))
-        set_ = np.isfinite(best[c, ..., 0])
-        out[c][set_] = best[c][set_][:, 1].astype(int) - 2
-    return out
+                        if all(0 <= p[0] < h and 0 <= p[1] < w for p in (a, b)):
+                            tie[c, y, x] |= old_tie[a] or old_tie[b]
+                            if all(np.isfinite(old[p][0]) for p in (a, b)):
+                                best[y, x] = min(tuple(best[y, x]), tuple(old[a]), tuple(old[b]))
+        set_ = np.isfinite(best[..., 0])
+        out[c, :h, :w][set_] = best[set_][:, 1].astype(int) - 2
+    return out, tie
 
 
 def test_project_labels_matches_a_slow_z_buffer(arm, device):
@@ -287,7 +309,9 @@ def test_project_labels_matches_a_slow_z_buffer(arm, device):
     labels[torch.rand(grid.shape, generator=gen) < 0.1] = -1
     config = OverlayConfig()
     fast = project_labels(small, labels.to(device), grid, config).cpu().numpy()
-    np.testing.assert_array_equal(fast, _slow_project(small, labels, grid, config))
+    slow, tie = _slow_project(small, labels, grid, config)
+    assert tie.mean() < 0.05 and (slow[~tie] != -1).mean() > 0.1  # most of the picture is compared
+    np.testing.assert_array_equal(fast[~tie], slow[~tie])
     # chunking does not change the answer
     tiny = OverlayConfig(chunk_bytes=1)
     np.testing.assert_array_equal(project_labels(small, labels.to(device), grid, tiny).cpu().numpy(), fast)

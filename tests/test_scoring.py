@@ -90,8 +90,10 @@ def test_nearest_float32_matches_loop_up_to_rounding_ties():
 def test_chunking_does_not_change_scores():
     occ, origin, points, R, t = _scene(seed=3)
     ref = score_rigid_motions(points, R, t, occ, origin, VS)
+    # a mean over other chunks sums in another order: equal up to float64 rounding, not bit for bit
     for kwargs in ({"block_evaluations": 1}, {"block_evaluations": 777}, {"chunk_bytes": 1}):
-        torch.testing.assert_close(score_rigid_motions(points, R, t, occ, origin, VS, **kwargs), ref, rtol=0, atol=0)
+        torch.testing.assert_close(score_rigid_motions(points, R, t, occ, origin, VS, **kwargs), ref, rtol=0,
+                                   atol=1e-13)
     tri = score_rigid_motions(points, R, t, occ, origin, VS, mode="trilinear")
     small = score_rigid_motions(points, R, t, occ, origin, VS, mode="trilinear", chunk_bytes=1)
     torch.testing.assert_close(small, tri, rtol=0, atol=1e-14)

@@ -136,8 +136,9 @@ def test_resolution_keeps_to_the_segments_that_claim_a_voxel():
     seg = segmentation.finish(state, hulls.shape[0], SegmentationConfig())
     resolved = seg.resolved[idx[:, 0], idx[:, 1], idx[:, 2]]
     assert torch.equal(resolved[idx[:, 0] >= 6], torch.full_like(resolved[idx[:, 0] >= 6], 2))
-    conf = seg.confidence[ref_hull]
-    assert float(conf.min()) >= 0 and float(conf.max()) <= 1
+    # where one segment alone may take a voxel the assignment is forced: full confidence there
+    conf = seg.confidence[idx[:, 0], idx[:, 1], idx[:, 2]]
+    torch.testing.assert_close(conf[idx[:, 0] >= 6], torch.ones_like(conf[idx[:, 0] >= 6]), rtol=0, atol=1e-6)
 
 
 def test_resolution_config_is_validated():
@@ -175,9 +176,12 @@ def test_tie_break_gives_contested_voxels_to_the_segments_that_keep_them_inside(
     accepted[1] = False
     out = segmentation._tie_break(state, state.masks, core, accepted, SegmentationConfig())
     assert torch.equal(out[0], x <= 9) and bool(out[1].all())
-    # off: the masks as they are
-    off = segmentation._tie_break(state, state.masks, core, accepted, SegmentationConfig(strict_share=0))
-    assert torch.equal(off, state.masks)
+    # off: every voxel both masks claim stays claimed by both, so the labels leave all of it ambiguous,
+    # where the tie-break on gives each bar its own voxels (test_tie_break_leaves_the_resolution_its_candidates)
+    off = SegmentationConfig(strict_share=0)
+    state.exclusive = segmentation._tie_break(state, state.masks, core, torch.ones(S, T, dtype=torch.bool), off)
+    seg = segmentation.finish(state, hulls.shape[0], off)
+    assert seg.ambiguous_voxels == int(ref_hull.sum())
 
 
 def test_tie_break_leaves_the_resolution_its_candidates():

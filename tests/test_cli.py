@@ -6,8 +6,10 @@ import shutil
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from torchseg import run as cli
+from torchseg.errors import TorchsegWarning
 from torchseg.synthetic import make_scene
 
 QUICK = ["--quiet", "--set", "hull.voxel_size=0.02"]
@@ -89,17 +91,29 @@ def test_interrupted_overwrite_keeps_the_old_run(scene_dir, run_dir, tmp_path, m
     assert sorted(p.name for p in tmp_path.iterdir()) == ["old"]
 
 
-@pytest.mark.parametrize("breakage, expected", [
-    ("missing_image", "000003.png"),
-    ("bad_rotation", "calibration.json"),
-    ("unknown_camera", "observations.csv"),
-    ("no_scene", "scene.json"),
+@pytest.mark.parametrize("breakage, expected, args", [
+    ("two_missing_images", "cam02, cam05", []),  # two of 8 views gone in one frame: over hull.max_absent_views
+    ("missing_image", "000003.png", ["--set", "hull.missing_silhouettes=error"]),  # FORMAT.md's strict reading
+    ("empty_silhouettes", "hold no object pixel", []),
+    ("no_points", "no body segment", []),
+    ("bad_rotation", "calibration.json", []),
+    ("unknown_camera", "observations.csv", []),
+    ("no_scene", "scene.json", []),
+    ("none", "a voxel_size of 0.0", ["--set", "hull.voxel_size=0.0002"]),  # refused before carving 2000 GiB
+    ("none", "device: expected str, got 5", ["--set", "device=5"]),
 ])
-def test_bad_scenes_get_one_line(scene_dir, tmp_path, capsys, breakage, expected):
+def test_bad_scenes_get_one_line(scene_dir, tmp_path, capsys, breakage, expected, args):
     bad = tmp_path / "scene"
     shutil.copytree(scene_dir, bad)
-    if breakage == "missing_image":
-        (bad / "silhouettes" / "cam02" / "000003.png").unlink()
+    if breakage in ("missing_image", "two_missing_images"):
+        for cam in ("cam02", "cam05") if breakage == "two_missing_images" else ("cam02",):
+            (bad / "silhouettes" / cam / "000003.png").unlink()
+    elif breakage == "empty_silhouettes":
+        for png in (bad / "silhouettes").rglob("*.png"):
+            Image.new("L", Image.open(png).size).save(png)
+    elif breakage == "no_points":
+        (bad / "observations.csv").write_text("frame,camera,point,u,v\n")
+        shutil.rmtree(bad / "ground_truth")
     elif breakage == "bad_rotation":
         cal = json.loads((bad / "calibration.json").read_text())
         cal["cameras"][1]["R"][0][0] = 2.0
@@ -107,13 +121,26 @@ def test_bad_scenes_get_one_line(scene_dir, tmp_path, capsys, breakage, expected
     elif breakage == "unknown_camera":
         with open(bad / "observations.csv", "a") as fh:
             fh.write("0,cam99,p0,1.0,2.0\n")
-    else:
+    elif breakage == "no_scene":
         (bad / "scene.json").unlink()
     out = tmp_path / "run"
-    assert cli.main(["--scene", str(bad), "--out", str(out), *QUICK]) == 2
+    assert cli.main(["--scene", str(bad), "--out", str(out), *QUICK, *NO_PICTURES, *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and expected in err[0], err
     assert not out.exists()
+
+
+def test_a_missing_silhouette_abstains_with_a_warning(scene_dir, tmp_path):
+    """One view's file gone in one frame: the run goes on without that view there, and says so."""
+    bad = tmp_path / "scene"
+    shutil.copytree(scene_dir, bad)
+    (bad / "silhouettes" / "cam02" / "000003.png").unlink()
+    out = tmp_path / "run"
+    with pytest.warns(TorchsegWarning, match="'cam02' missing in frame 3"):
+        assert cli.main(["--scene", str(bad), "--out", str(out), *QUICK, *NO_PICTURES]) == 0
+    seg = json.loads((out / "segments.json").read_text())
+    assert any("'cam02' missing in frame 3" in w for w in seg["warnings"])
+    assert "cam02" in (out / "report.html").read_text()
 
 
 def test_bad_options_get_one_line(scene_dir, tmp_path, capsys):

@@ -13,6 +13,7 @@ from PIL import Image
 
 from torchseg.cameras import Cameras, look_at
 from torchseg.errors import SceneError, ShapeError
+from torchseg.grid import VoxelGrid
 from torchseg.scene import Scene, read_scene, write_scene
 
 RESOLUTION = ((16, 12), (16, 12), (12, 10))  # (width, height); the third camera is smaller
@@ -378,9 +379,8 @@ def test_ama_frames_beyond_scene_json(tmp_path):
 def test_ama_missing_image(tmp_path):
     root = write_ama(ama_scene(frames=3), tmp_path / "a")
     (root / "silhouettes" / "Silhouette2_0002.png").unlink()
-    with pytest.raises(SceneError) as e:
-        read_scene(root)
-    assert_names(e, "Silhouette2_0002.png", "silhouettes", "missing image")
+    s = read_scene(root)  # that view abstains in that frame (hull.missing_silhouettes)
+    assert s.absent.nonzero().tolist() == [[1, 1]] and not bool(s.silhouettes[1, 1].any())
 
 
 def test_ama_wrong_image_size(tmp_path):
@@ -613,9 +613,16 @@ def test_missing_folder(tmp_path):
 def test_missing_image_names_the_file(tmp_path):
     raw = tiny_raw()
     del raw.images["silhouettes/cam01/000001.png"]
-    with pytest.raises(SceneError) as e:
-        read_scene(raw.write(tmp_path / "s"))
+    s = read_scene(raw.write(tmp_path / "s"))
+    assert s.absent.nonzero().tolist() == [[1, 1]] and not bool(s.silhouettes[1, 1].any())
+    from torchseg.hull import HullConfig, screen_views
+
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (2, 2, 2))
+    with pytest.raises(SceneError) as e:  # FORMAT.md's strict reading, on demand
+        screen_views(s, grid, HullConfig(missing_silhouettes="error"))
     assert_names(e, str(Path("cam01") / "000001.png"), "silhouettes", "missing image")
+    back = read_scene(write_scene(s, tmp_path / "back"))  # the gap is written as a gap
+    assert torch.equal(back.absent, s.absent)
 
 
 def test_missing_camera_folder(tmp_path):

@@ -16,7 +16,7 @@ from pathlib import Path
 import tomllib
 
 from .clustering import ClusteringConfig
-from .errors import ConfigError
+from .errors import ConfigError, check_number, plain
 from .hull import HullConfig
 from .kinematics import KinematicsConfig
 from .motion_search import MotionSearchConfig
@@ -44,6 +44,12 @@ class OutputConfig:
     """write report.html"""
     frame_time: float = 1 / 30
     """seconds between frames in the BVH and glTF animations"""
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            if f.name != "frame_time" and not isinstance(getattr(self, f.name), bool):
+                raise ConfigError(f"output.{f.name}: expected true or false, got {plain(getattr(self, f.name))}")
+        check_number("output.frame_time", self.frame_time, above=0)
 
 
 @dataclass(frozen=True)
@@ -79,10 +85,10 @@ def from_dict(data: dict, base: Config | None = None, source: str = "config") ->
     for key, value in data.items():
         if key in known:
             if not isinstance(value, dict):
-                raise ConfigError(f"{source}: [{key}] must be a table, got {value!r}")
+                raise ConfigError(f"{source}: [{key}] must be a table, got {plain(value)}")
             top[key] = _section(known[key], getattr(base, key), value, f"{source}: {key}")
         elif key in {f.name for f in dataclasses.fields(Config)}:
-            top[key] = value
+            top[key] = _coerce(value, typing.get_type_hints(Config)[key], f"{source}: {key}")
         else:
             valid = sorted([*known, *(f.name for f in dataclasses.fields(Config) if f.name not in known)])
             raise ConfigError(f"{source}: unknown section {key!r}, valid: {valid}")
@@ -145,7 +151,7 @@ def _coerce(value, hint, where: str):
         if t in (str, bool) and isinstance(value, t):
             return value
     names = " or ".join(getattr(t, "__name__", str(t)) for t in allowed)
-    raise ConfigError(f"{where}: expected {names}, got {value!r}")
+    raise ConfigError(f"{where}: expected {names}, got {plain(value)}")
 
 
 def _parse_override(item: str) -> dict:

@@ -6,9 +6,11 @@ user can fix the input without reading the code.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 
 
@@ -24,6 +26,14 @@ class ConfigError(TorchsegError, ValueError):
     """A configuration key or value is unknown or out of range."""
 
 
+class TorchsegWarning(UserWarning):
+    """A result torchseg computed on purpose despite a fault it met (a dropped view, a fallback).
+
+    ``pipeline.run`` collects every one raised during a run into ``RunResult.warnings``, and
+    the run folder writes them to summary.json, segments.json and report.html.
+    """
+
+
 class SceneError(TorchsegError, ValueError):
     """A scene folder is malformed: the message names the file and the field."""
 
@@ -32,6 +42,32 @@ class SceneError(TorchsegError, ValueError):
         self.field = field
         where = f"{self.path}" + (f" [{field}]" if field else "")
         super().__init__(f"{where}: {message}")
+
+
+def check_number(name: str, value, *, integer: bool = False, minimum: float | None = None,
+                 above: float | None = None, maximum: float | None = None) -> None:
+    """Raise ``ConfigError`` unless ``value`` is a finite number (an int when ``integer``; never a bool)
+    with ``value >= minimum``, ``value > above`` and ``value <= maximum`` (each when given).
+
+    For configs' ``__post_init__``: ``check_number("hull.voxel_size", v, above=0)`` ->
+    "hull.voxel_size: expected a finite number > 0, got 0.0".
+    """
+    kinds = (int,) if integer else (int, float)
+    ok = isinstance(value, kinds) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (minimum is None or value >= minimum) and (above is None or value > above)
+    ok = ok and (maximum is None or value <= maximum)
+    if not ok:
+        bounds = [f">= {minimum}" if minimum is not None else "", f"> {above}" if above is not None else "",
+                  f"<= {maximum}" if maximum is not None else ""]
+        what = ("an integer" if integer else "a finite number") + " " + " and ".join(b for b in bounds if b)
+        raise ConfigError(f"{name}: expected {what}, got {plain(value)}")
+
+
+def plain(value) -> str:
+    """A value as a user wrote it: numpy scalars as Python ones (``'abc'``, not ``np.str_('abc')``)."""
+    if isinstance(value, np.generic):
+        value = value.item()
+    return repr(value)
 
 
 def check_shape(name: str, tensor: torch.Tensor, expected: Sequence[int | str | None]) -> None:

@@ -21,12 +21,14 @@ import torch
 from kornia.geometry.calibration import distort_points
 
 from .cameras import Cameras
-from .errors import ConfigError, SceneError, ShapeError, check_shape
+from .errors import ConfigError, SceneError, ShapeError, TorchsegWarning, check_number, check_shape, plain
 from .grid import VoxelGrid
 from .scene import Scene
 
 #: Valid values of ``HullConfig.outside_image``.
 OUTSIDE_IMAGE = ("abstain", "empty")
+#: Valid values of ``HullConfig.missing_silhouettes``.
+MISSING_SILHOUETTES = ("abstain", "error")
 
 #: Floats held per voxel and camera while projecting: the (C, n) intermediates of
 #: kornia's distortion polynomial (measured peak ~38) plus the gather index.
@@ -39,6 +41,8 @@ _DEPTH_TOLERANCE = 1e-5
 #: until a round keeps more than this fraction of the volume.
 _BOUNDS_ROUNDS = 4
 _BOUNDS_SETTLED = 0.8
+#: Bytes per voxel and frame the working grid holds: the hull (bool), and its inside fraction (float32).
+_HULL_BYTES, _FRACTION_BYTES = 1, 4
 #: Lens curvature margin = this times the summed second differences of the projected
 #: cell corners: the interpolation bound L^2 |g''| / 8 with a safety factor of 2.
 _CURVATURE_SAFETY = 0.25
@@ -62,39 +66,51 @@ class HullConfig:
     """Pixels added around a cell's projected footprint against float rounding (lens curvature is added per cell)."""
     chunk_bytes: int = 256 * 2**20
     """Memory budget of the largest intermediate, in bytes."""
+    max_grid_bytes: int = 4 * 2**30
+    """Memory budget of the working grid (every frame's hull and inside fractions), in bytes: a voxel size
+    that needs more is refused before anything is carved, with the voxel size that fits."""
     supersample: int = 4
     """``occupancy_fractions``: sub-samples per voxel edge (s^3 per voxel); a voxel's fraction is their share inside."""
     fractions: bool = True
     """The pipeline also carves every voxel's inside fraction, and the motion searches score against it."""
+    missing_silhouettes: str = "abstain"
+    """A missing silhouette file: "abstain" (that view does not vote in that frame, with a warning) or "error"."""
+    disagreement: float = 0.5
+    """A view whose mask rejects this share of the hull the other views agree on is left out of that frame, with a
+    warning (a mask the segmenter lost the object in); 1 turns the check off."""
+    max_absent_views: int = 1
+    """Most views a frame may carve without (missing or left out); more raise an error naming cameras and frames."""
 
     def __post_init__(self):
-        if not (isinstance(self.voxel_size, (int, float)) and self.voxel_size > 0 and math.isfinite(self.voxel_size)):
-            raise ConfigError(f"hull.voxel_size: expected a positive finite number, got {self.voxel_size!r}")
+        check_number("hull.voxel_size", self.voxel_size, above=0)
         if not isinstance(self.fractions, bool):
-            raise ConfigError(f"hull.fractions: expected true or false, got {self.fractions!r}")
-        for name, low in (("max_disagreeing_views", 0), ("min_views", 1), ("coarse_factor", 1), ("supersample", 1)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"hull.{name}: expected an integer >= {low}, got {value!r}")
+            raise ConfigError(f"hull.fractions: expected true or false, got {plain(self.fractions)}")
+        for name, low in (("max_disagreeing_views", 0), ("min_views", 1), ("coarse_factor", 1), ("supersample", 1),
+                          ("chunk_bytes", 2**16), ("max_grid_bytes", 2**16)):
+            check_number(f"hull.{name}", getattr(self, name), integer=True, minimum=low)
         if self.outside_image not in OUTSIDE_IMAGE:
-            raise ConfigError(f"hull.outside_image: expected one of {list(OUTSIDE_IMAGE)}, got {self.outside_image!r}")
-        margin = self.coarse_margin_px
-        if not (isinstance(margin, (int, float)) and margin >= 0 and math.isfinite(margin)):
-            raise ConfigError(f"hull.coarse_margin_px: expected a finite number >= 0, got {margin!r}")
-        if not isinstance(self.chunk_bytes, int) or isinstance(self.chunk_bytes, bool) or self.chunk_bytes < 2**16:
-            raise ConfigError(f"hull.chunk_bytes: expected an integer >= 65536, got {self.chunk_bytes!r}")
+            raise ConfigError(f"hull.outside_image: expected one of {list(OUTSIDE_IMAGE)}, "
+                              f"got {plain(self.outside_image)}")
+        check_number("hull.coarse_margin_px", self.coarse_margin_px, minimum=0)
+        if self.missing_silhouettes not in MISSING_SILHOUETTES:
+            raise ConfigError(f"hull.missing_silhouettes: expected one of {list(MISSING_SILHOUETTES)}, "
+                              f"got {plain(self.missing_silhouettes)}")
+        check_number("hull.disagreement", self.disagreement, above=0, maximum=1)
+        check_number("hull.max_absent_views", self.max_absent_views, integer=True, minimum=0)
 
 
 @dataclass(frozen=True)
 class Views:
     """Every frame's silhouettes with their cameras, to carve a hull finer than the grid where a search needs it.
 
-    cameras: C cameras; silhouettes (F, C, H, W) bool; config: the carving rule (``HullConfig``).
+    cameras: C cameras; silhouettes (F, C, H, W) bool; config: the carving rule (``HullConfig``);
+    absent (F, C) bool or None: the views that abstain in each frame (``Scene.absent``).
     """
 
     cameras: Cameras
     silhouettes: torch.Tensor
     config: HullConfig = HullConfig()
+    absent: torch.Tensor | None = None
 
     def __post_init__(self):
         if not isinstance(self.silhouettes, torch.Tensor) or self.silhouettes.dim() != 4:
@@ -104,6 +120,8 @@ class Views:
         _check_silhouettes(self.cameras, self.silhouettes)
         if not isinstance(self.config, HullConfig):
             raise ConfigError(f"config: expected a HullConfig, got {type(self.config).__name__}")
+        if self.absent is not None:
+            _active(self.absent, self.silhouettes)
 
     @property
     def frames(self) -> int:
@@ -122,21 +140,24 @@ class Views:
         fine = grid.subdivide(factor)
         box = VoxelGrid(tuple(o + fine.voxel_size * a * factor for o, a in zip(fine.origin, lo)), fine.voxel_size,
                         tuple((b - a) * factor for a, b in zip(lo, hi)))
-        return box, carve(self.cameras, self.silhouettes[frame], box, self.config)
+        absent = None if self.absent is None else self.absent[frame]
+        return box, carve(self.cameras, self.silhouettes[frame], box, self.config, absent)
 
 
 # public API ----------------------------------------------------------------------------
 
 
 def carve_dense(cameras: Cameras, silhouettes: torch.Tensor, grid: VoxelGrid,
-                config: HullConfig = HullConfig()) -> torch.Tensor:
+                config: HullConfig = HullConfig(), absent: torch.Tensor | None = None) -> torch.Tensor:
     """Visual hull by testing every voxel centre: silhouettes (C, H, W) or (F, C, H, W) bool.
 
     Returns occupancy (X, Y, Z) or (F, X, Y, Z) bool on the silhouettes' device; (H, W) is
     ``cameras.image_size``. Voxels are chunked to ``config.chunk_bytes``; each chunk is
-    projected once and gathered for all F frames.
+    projected once and gathered for all F frames. absent (C,) or (F, C) bool, optional: views
+    that abstain in a frame (their silhouette is missing or left out), as if they saw nothing.
     """
     rig, sil, single = _prepare(cameras, silhouettes, grid, config)
+    active = _active(absent, sil)
     F = sil.shape[0]
     out = torch.zeros(F, grid.numel, dtype=torch.bool, device=sil.device)
     if F:
@@ -145,13 +166,13 @@ def carve_dense(cameras: Cameras, silhouettes: torch.Tensor, grid: VoxelGrid,
         for start in range(0, grid.numel, step):
             stop = min(start + step, grid.numel)
             index = torch.arange(start, stop, device=sil.device)
-            out[:, start:stop] = _voxel_occupancy(rig, flat_sil, grid, _unravel(index, grid.shape))
+            out[:, start:stop] = _voxel_occupancy(rig, flat_sil, grid, _unravel(index, grid.shape), active)
     out = out.reshape(F, *grid.shape)
     return out[0] if single else out
 
 
 def carve(cameras: Cameras, silhouettes: torch.Tensor, grid: VoxelGrid,
-          config: HullConfig = HullConfig()) -> torch.Tensor:
+          config: HullConfig = HullConfig(), absent: torch.Tensor | None = None) -> torch.Tensor:
     """Visual hull coarse to fine, equal voxel for voxel to ``carve_dense``.
 
     Silhouettes (C, H, W) or (F, C, H, W) bool -> occupancy (X, Y, Z) or (F, X, Y, Z) bool.
@@ -161,15 +182,15 @@ def carve(cameras: Cameras, silhouettes: torch.Tensor, grid: VoxelGrid,
     curvature term). Summed-area tables count the object pixels in each box, which bounds
     every voxel's number of seeing and of outside-voting cameras; cells whose bounds
     settle the rule are filled or emptied whole, the rest are carved voxel by voxel, so
-    the cost grows with the hull's surface rather than its volume.
+    the cost grows with the hull's surface rather than its volume. absent as in ``carve_dense``.
     """
-    occupancy, _ = _carve_coarse_to_fine(cameras, silhouettes, grid, config)
+    occupancy, _ = _carve_coarse_to_fine(cameras, silhouettes, grid, config, absent)
     return occupancy
 
 
 def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: VoxelGrid,
                         config: HullConfig = HullConfig(), supersample: int | None = None,
-                        hulls: torch.Tensor | None = None) -> torch.Tensor:
+                        hulls: torch.Tensor | None = None, absent: torch.Tensor | None = None) -> torch.Tensor:
     """Anti-aliased visual hull: the fraction of each voxel inside it, in [0, 1].
 
     Silhouettes (C, H, W) or (F, C, H, W) bool -> fractions (X, Y, Z) or (F, X, Y, Z)
@@ -184,7 +205,7 @@ def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: Voxel
     hulls (X, Y, Z) or (F, X, Y, Z) bool, optional: the binary hulls of the same silhouettes
     (``carve``). Then only the voxels within one voxel of their surface are subdivided, the
     others keep their binary value, which skips the per-voxel cell test (most of the cost
-    on a large grid) at the price of missing a part thinner than two voxels.
+    on a large grid) at the price of missing a part thinner than two voxels. absent as in ``carve_dense``.
     """
     s = config.supersample if supersample is None else supersample
     if not isinstance(s, int) or isinstance(s, bool) or s < 1:
@@ -193,6 +214,7 @@ def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: Voxel
         raise ShapeError(f"grid: expected a torchseg.VoxelGrid, got {type(grid).__name__}")
     fine = grid.subdivide(s)
     rig, sil, single = _prepare(cameras, silhouettes, fine, config)
+    active = _active(absent, sil)
     dev = sil.device
     F = sil.shape[0]
     out = torch.zeros(F, grid.numel, dtype=torch.float32, device=dev)
@@ -214,7 +236,7 @@ def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: Voxel
             sat = _summed_area(sil[frames])
             undecided = torch.zeros(grid.numel, dtype=torch.bool, device=dev)
             for cells_x in _slabs(rig, fine, s, frames, config):
-                index, occupied, empty, _ = _classify_cells(rig, sat, fine, s, cells_x, config)
+                index, occupied, empty, _ = _classify_cells(rig, sat, fine, s, cells_x, config, active[frames])
                 out[frames, index] = occupied.to(torch.float32)
                 undecided[index] = ~(occupied | empty).all(0)
         flat_sil = sil[frames].reshape(Fb, -1)
@@ -223,7 +245,7 @@ def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: Voxel
         step = max(1, _voxels_per_chunk(config, rig.C, Fb, rig.dtype) // s**3)
         for start in range(0, len(todo), step):
             ijk = (todo_ijk[start:start + step, None, :] * s + offsets).reshape(-1, 3)  # (m s^3, 3) sub-voxels
-            inside = _voxel_occupancy(rig, flat_sil, fine, ijk).view(Fb, -1, s**3)
+            inside = _voxel_occupancy(rig, flat_sil, fine, ijk, active[frames]).view(Fb, -1, s**3)
             out[frames, todo[start:start + step]] = inside.sum(-1, dtype=torch.int32).to(torch.float32) / s**3
     out = out.reshape(F, *grid.shape)
     return out[0] if single else out
@@ -232,17 +254,111 @@ def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: Voxel
 def visual_hull_fractions(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(),
                           hulls: torch.Tensor | None = None) -> torch.Tensor:
     """``occupancy_fractions`` of every frame of ``scene`` on ``grid``: (F, X, Y, Z) float32 in [0, 1]
-    (hulls (F, X, Y, Z) bool, optional: the binary hulls, to subdivide only near their surface)."""
+    (hulls (F, X, Y, Z) bool, optional: the binary hulls, to subdivide only near their surface);
+    the views ``scene.absent`` marks abstain."""
     if not isinstance(scene, Scene):
         raise ShapeError(f"scene: expected a torchseg.Scene, got {type(scene).__name__}")
-    return occupancy_fractions(scene.cameras, scene.silhouettes, grid, config, hulls=hulls)
+    return occupancy_fractions(scene.cameras, scene.silhouettes, grid, config, hulls=hulls, absent=scene.absent)
 
 
 def visual_hulls(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig()) -> torch.Tensor:
-    """Visual hull of every frame of ``scene`` on ``grid``: (F, X, Y, Z) bool on the scene's device."""
+    """Visual hull of every frame of ``scene`` on ``grid``: (F, X, Y, Z) bool on the scene's device.
+
+    The views ``scene.absent`` marks abstain (``screen_views`` sets them). A frame whose hull is
+    empty raises ``SceneError`` naming the silhouettes: nothing downstream can work without it.
+    """
     if not isinstance(scene, Scene):
         raise ShapeError(f"scene: expected a torchseg.Scene, got {type(scene).__name__}")
-    return carve(scene.cameras, scene.silhouettes, grid, config)
+    hulls = carve(scene.cameras, scene.silhouettes, grid, config, scene.absent)
+    empty = (~hulls.flatten(1).any(1)).nonzero()[:, 0].tolist()
+    if empty:
+        blank = [scene.cameras.names[c] for c in range(len(scene.cameras))
+                 if not bool(scene.silhouettes[empty[0], c].any())]
+        why = (f"{'all' if len(blank) == len(scene.cameras) else len(blank)} of the {len(scene.cameras)} silhouettes "
+               f"of frame {empty[0]} hold no object pixel ({', '.join(blank[:8])})" if blank else
+               f"the silhouettes of frame {empty[0]} share no point inside the working volume {grid.shape} "
+               f"at {grid.voxel_size:g} m (a wrong calibration or bounds?)")
+        raise SceneError(_folder(scene, "silhouettes"), "silhouettes",
+                         f"the visual hull is empty in {len(empty)} of {scene.frames} frames ({_frames(empty)}): "
+                         + why)
+    return hulls
+
+
+def screen_views(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig()) -> Scene:
+    """The scene with every view that disagrees with the others in a frame marked absent there, with a warning.
+
+    A view disagrees when its mask rejects at least ``config.disagreement`` of the voxels the other
+    views agree on (the hull carved with one more disagreeing view allowed, ``k + 1`` of C) that it
+    sees: a mask the segmenter lost the object in, or cut, while the other views see the whole object.
+    A boundary a pixel or two off rejects only a thin shell. Views absent already (a missing
+    silhouette file) count with them; more than ``config.max_absent_views`` in one frame raises
+    ``SceneError`` naming the cameras and frames. With ``missing_silhouettes = "error"`` a missing
+    file raises instead (FORMAT.md's strict reading).
+    """
+    if not isinstance(scene, Scene):
+        raise ShapeError(f"scene: expected a torchseg.Scene, got {type(scene).__name__}")
+    F, C = scene.frames, len(scene.cameras)
+    absent = (torch.zeros(F, C, dtype=torch.bool, device=scene.device) if scene.absent is None
+              else scene.absent.clone())
+    if bool(absent.any()) and config.missing_silhouettes == "error":
+        f, c = absent.nonzero()[0].tolist()
+        raise SceneError(_folder(scene, "silhouettes") / scene.cameras.names[c] / f"{f:06d}.png", "silhouettes",
+                         f"missing image ({int(absent.sum())} in all; hull.missing_silhouettes = \"abstain\" "
+                         "lets a missing view abstain)")
+    if config.disagreement < 1 and C > 2:
+        loose = replace(config, max_disagreeing_views=config.max_disagreeing_views + 1)
+        agreed = carve(scene.cameras, scene.silhouettes, grid, loose, absent)  # (F, X, Y, Z)
+        share = _rejected_share(scene, grid, agreed, absent, loose)  # (F, C)
+        dropped = (share >= config.disagreement) & ~absent
+        for f, c in dropped.nonzero().tolist():
+            warnings.warn(f"hull: camera {scene.cameras.names[c]!r} left out of frame {f}: its silhouette rejects "
+                          f"{100 * float(share[f, c]):.0f}% of the hull the other views agree on", TorchsegWarning,
+                          stacklevel=2)
+        absent |= dropped
+    missing = scene.absent if scene.absent is not None else torch.zeros_like(absent)
+    for f, c in missing.nonzero().tolist():
+        warnings.warn(f"hull: silhouette of camera {scene.cameras.names[c]!r} missing in frame {f}: that view "
+                      "abstains", TorchsegWarning, stacklevel=2)
+    over = (absent.sum(1) > config.max_absent_views).nonzero()[:, 0].tolist()
+    if over:
+        cams = sorted({scene.cameras.names[c] for f in over for c in absent[f].nonzero()[:, 0].tolist()})
+        raise SceneError(_folder(scene, "silhouettes"), "silhouettes",
+                         f"{int(absent[over[0]].sum())} views missing or disagreeing with the rest in frame "
+                         f"{over[0]} ({len(over)} such frames: {_frames(over)}; cameras {', '.join(cams)}), over "
+                         f"hull.max_absent_views = {config.max_absent_views}")
+    return replace(scene, absent=absent if bool(absent.any()) else None)
+
+
+def _rejected_share(scene: Scene, grid: VoxelGrid, agreed: torch.Tensor, absent: torch.Tensor,
+                    config: HullConfig) -> torch.Tensor:
+    """(F, C): per frame and view, the share of the ``agreed`` hull voxels it sees that its mask rejects."""
+    rig = _Rig(scene.cameras.to(scene.device), grid, config)
+    F, C = absent.shape
+    share = torch.zeros(F, C, dtype=torch.float64, device=scene.device)
+    flat_sil = scene.silhouettes.reshape(F, C, -1)
+    for f in range(F):
+        ijk = agreed[f].nonzero()
+        if not len(ijk):
+            continue
+        centres = grid.origin_tensor(ijk.device, rig.dtype) + grid.voxel_size * ijk.to(rig.dtype)
+        u, v, z = rig.project(centres)
+        u, v = torch.round(u), torch.round(v)
+        seen = (z > 0) & (u >= 0) & (u <= rig.last_u) & (v >= 0) & (v <= rig.last_v)  # (C, n)
+        zero = torch.zeros_like(u)
+        pixel = torch.where(seen, v, zero).long() * rig.W + torch.where(seen, u, zero).long()
+        inside = torch.gather(flat_sil[f], 1, pixel) & seen
+        share[f] = (seen & ~inside).sum(1) / seen.sum(1).clamp_min(1)
+    return share.masked_fill(absent, 0.0)
+
+
+def _folder(scene: Scene, name: str):
+    from pathlib import Path
+
+    return Path(scene.path or scene.name) / name
+
+
+def _frames(frames: list[int]) -> str:
+    return ", ".join(map(str, frames[:10])) + (", ..." if len(frames) > 10 else "")
 
 
 def scene_grid(scene: Scene, config: HullConfig = HullConfig()) -> VoxelGrid:
@@ -251,16 +367,36 @@ def scene_grid(scene: Scene, config: HullConfig = HullConfig()) -> VoxelGrid:
         raise ShapeError(f"scene: expected a torchseg.Scene, got {type(scene).__name__}")
     bounds = scene.bounds
     if bounds is None:
-        bounds = working_bounds(scene.cameras, scene.silhouettes, scene.points3d, config=config)
-    return VoxelGrid.from_bounds(bounds[0], bounds[1], config.voxel_size)
+        bounds = working_bounds(scene.cameras, scene.silhouettes, scene.points3d, config=config, absent=scene.absent)
+    grid = VoxelGrid.from_bounds(bounds[0], bounds[1], config.voxel_size)
+    _check_grid_budget(grid, bounds, scene.frames, config)
+    return grid
+
+
+def _check_grid_budget(grid: VoxelGrid, bounds, frames: int, config: HullConfig) -> None:
+    """Refuse, before anything is allocated, a grid whose hulls (and fractions) exceed ``max_grid_bytes``."""
+    per_voxel = frames * (_HULL_BYTES + (_FRACTION_BYTES if config.fractions else 0))
+    if grid.numel * per_voxel <= config.max_grid_bytes:
+        return
+    fits = config.voxel_size * (grid.numel * per_voxel / config.max_grid_bytes) ** (1 / 3)
+    while VoxelGrid.from_bounds(bounds[0], bounds[1], fits).numel * per_voxel > config.max_grid_bytes:
+        fits *= 1.01
+    step = 10.0 ** (math.floor(math.log10(fits)) - 1)  # two significant digits, rounded up
+    fits = round(math.ceil(fits / step) * step, 12)
+    raise ConfigError(
+        f"hull.voxel_size: a grid of {' x '.join(map(str, grid.shape))} voxels over {frames} frames needs "
+        f"{grid.numel * per_voxel / 2**30:.1f} GiB for its hulls, over hull.max_grid_bytes = "
+        f"{config.max_grid_bytes / 2**30:.1f} GiB; a voxel_size of {fits:g} m or more fits, got {config.voxel_size:g}")
 
 
 def working_bounds(cameras: Cameras, silhouettes: torch.Tensor, points: torch.Tensor | None = None,
                    margin: float = 0.05, cells: int = 32, min_view_fraction: float = 0.5,
-                   config: HullConfig = HullConfig()) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+                   config: HullConfig = HullConfig(), absent: torch.Tensor | None = None,
+                   ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     """World box ((x0, y0, z0), (x1, y1, z1)) that holds the object, for scenes without bounds.
 
-    Silhouettes (C, H, W) or (F, C, H, W) bool; points (N, 3) or (F, N, 3), NaN where missing.
+    Silhouettes (C, H, W) or (F, C, H, W) bool; points (N, 3) or (F, N, 3), NaN where missing;
+    absent (C,) or (F, C) bool, optional: views that abstain (``carve_dense``).
 
     The point the cameras look at is where their optical axes pass closest to each other
     (least squares). A search box spans the camera centres and that point widened on
@@ -282,6 +418,7 @@ def working_bounds(cameras: Cameras, silhouettes: torch.Tensor, points: torch.Te
     if not (isinstance(min_view_fraction, (int, float)) and 0 <= min_view_fraction <= 1):
         raise ConfigError(f"min_view_fraction: expected a number in [0, 1], got {min_view_fraction!r}")
     sil = _check_silhouettes(cameras, silhouettes)
+    active = _active(absent, sil)
     if points is not None:
         check_shape("points", points, ("*", "N", 3))
     cams = cameras.to(sil.device)
@@ -301,7 +438,7 @@ def working_bounds(cameras: Cameras, silhouettes: torch.Tensor, points: torch.Te
     search_config = replace(config, min_views=views)
     box = (lo, hi)
     for _ in range(_BOUNDS_ROUNDS):
-        found = _kept_box(cams, sil, box[0], box[1], cells, search_config)
+        found = _kept_box(cams, sil, box[0], box[1], cells, search_config, active)
         if found is None:  # no cell can hold the hull (in a later round: the earlier cells held none either)
             box = None
             break
@@ -328,7 +465,7 @@ def working_bounds(cameras: Cameras, silhouettes: torch.Tensor, points: torch.Te
     return tuple(float(v) for v in out_lo), tuple(float(v) for v in out_hi)
 
 
-def _kept_box(cams, sil, lo, hi, cells, config):
+def _kept_box(cams, sil, lo, hi, cells, config, active):
     """The box (lo, hi) of the search cells over [lo, hi] (3,) each that may hold the hull; None if none may."""
     size = float((hi - lo).max()) / cells
     shape = tuple(max(1, math.ceil(float(e) / size - 1e-9)) for e in hi - lo)
@@ -338,7 +475,7 @@ def _kept_box(cams, sil, lo, hi, cells, config):
     for frames in _frame_batches(sil, config):
         sat = _summed_area(sil[frames])
         for cells_x in _slabs(rig, search, 1, frames, config):
-            index, _, empty, ahead = _classify_cells(rig, sat, search, 1, cells_x, config)
+            index, _, empty, ahead = _classify_cells(rig, sat, search, 1, cells_x, config, active[frames])
             kept[index] |= ~empty.all(0) & ahead
     if not bool(kept.any()):
         return None
@@ -365,10 +502,17 @@ class _Rig:
         self.last_u = (wh[:, 0] - 1)[:, None]  # (C, 1) last pixel column of each camera
         self.last_v = (wh[:, 1] - 1)[:, None]
         self.C = len(cameras)
-        self.needed = max(config.min_views, self.C) if config.outside_image == "empty" else config.min_views
+        self.empty_mode = config.outside_image == "empty"
+        self.min_views = config.min_views
         self.tolerance = max(config.max_disagreeing_views, 0)
         scale = max(max(abs(o) for o in grid.origin), max(abs(u) for u in grid.upper))
         self.depth_tol = _DEPTH_TOLERANCE * (1.0 + scale + float(self.t.abs().max()))
+
+    def needed(self, active: torch.Tensor) -> torch.Tensor:
+        """Fewest seeing cameras (Fb, 1) an occupied voxel needs, for the voting views active (Fb, C) bool:
+        under "empty" every voting view must see it."""
+        count = active.sum(1, keepdim=True)
+        return count.clamp_min(self.min_views) if self.empty_mode else torch.full_like(count, self.min_views)
 
     def project(self, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """World points X (n, 3) -> pixel columns u (C, n), rows v (C, n), depths (C, n).
@@ -391,8 +535,10 @@ class _Rig:
         return u, v, z
 
 
-def _voxel_occupancy(rig: _Rig, flat_sil: torch.Tensor, grid: VoxelGrid, ijk: torch.Tensor) -> torch.Tensor:
-    """The exact rule at voxel centres ijk (n, 3) long, for flat silhouettes (F, C*H*W): (F, n) bool."""
+def _voxel_occupancy(rig: _Rig, flat_sil: torch.Tensor, grid: VoxelGrid, ijk: torch.Tensor,
+                     active: torch.Tensor) -> torch.Tensor:
+    """The exact rule at voxel centres ijk (n, 3) long, for flat silhouettes (F, C*H*W) of which the views
+    active (F, C) bool vote: (F, n) bool."""
     centres = grid.origin_tensor(ijk.device, rig.dtype) + grid.voxel_size * ijk.to(rig.dtype)  # (n, 3)
     u, v, z = rig.project(centres)
     u, v = torch.round(u), torch.round(v)
@@ -400,22 +546,24 @@ def _voxel_occupancy(rig: _Rig, flat_sil: torch.Tensor, grid: VoxelGrid, ijk: to
     camera = torch.arange(rig.C, device=ijk.device)[:, None] * (rig.H * rig.W)
     zero = torch.zeros_like(u)
     pixel = camera + torch.where(seen, v, zero).long() * rig.W + torch.where(seen, u, zero).long()  # (C, n)
+    seen = seen[None] & active[:, :, None]  # (F, C, n)
     inside = flat_sil[:, pixel] & seen  # (F, C, n)
-    n_seen = seen.sum(0)  # (n,)
+    n_seen = seen.sum(1)  # (F, n)
     n_out = n_seen - inside.sum(1)  # (F, n)
-    return (n_seen >= rig.needed) & (n_out <= rig.tolerance)
+    return (n_seen >= rig.needed(active)) & (n_out <= rig.tolerance)
 
 
 # the coarse cell test --------------------------------------------------------------------
 
 
-def _carve_coarse_to_fine(cameras, silhouettes, grid, config):
+def _carve_coarse_to_fine(cameras, silhouettes, grid, config, absent=None):
     """``carve``, also returning how many voxels were tested one by one."""
     if not isinstance(config, HullConfig):
         raise ConfigError(f"config: expected a HullConfig, got {type(config).__name__}")
     if config.coarse_factor == 1:
-        return carve_dense(cameras, silhouettes, grid, config), grid.numel
+        return carve_dense(cameras, silhouettes, grid, config, absent), grid.numel
     rig, sil, single = _prepare(cameras, silhouettes, grid, config)
+    active = _active(absent, sil)
     f = config.coarse_factor
     dev = sil.device
     F = sil.shape[0]
@@ -431,7 +579,7 @@ def _carve_coarse_to_fine(cameras, silhouettes, grid, config):
         full = torch.zeros(Fb, n_cells, dtype=torch.bool, device=dev)
         undecided = torch.zeros(n_cells, dtype=torch.bool, device=dev)
         for cells_x in _slabs(rig, grid, f, frames, config):
-            index, occupied, empty, _ = _classify_cells(rig, sat, grid, f, cells_x, config)
+            index, occupied, empty, _ = _classify_cells(rig, sat, grid, f, cells_x, config, active[frames])
             full[:, index] = occupied
             undecided[index] = ~(occupied | empty).all(0)
         fine = full.reshape(Fb, *cshape)
@@ -447,17 +595,17 @@ def _carve_coarse_to_fine(cameras, silhouettes, grid, config):
             ijk = (todo[start:start + step, None, :] * f + offsets).reshape(-1, 3)  # (m f^3, 3)
             ijk = ijk[(ijk < torch.tensor(grid.shape, device=dev)).all(-1)]
             flat = (ijk[:, 0] * Y + ijk[:, 1]) * Z + ijk[:, 2]
-            flat_out[frames, flat] = _voxel_occupancy(rig, flat_sil, grid, ijk)
+            flat_out[frames, flat] = _voxel_occupancy(rig, flat_sil, grid, ijk, active[frames])
             refined += len(ijk)
     return (out[0] if single else out), refined
 
 
-def _classify_cells(rig: _Rig, sat: torch.Tensor, grid: VoxelGrid, f: int, cells_x: range,
-                    config: HullConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def _classify_cells(rig: _Rig, sat: torch.Tensor, grid: VoxelGrid, f: int, cells_x: range, config: HullConfig,
+                    active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Settle the cells of the coarse x-slab ``cells_x`` where the footprint bounds allow.
 
-    sat: summed-area tables (Fb, C*(H+1)*(W+1)) int32. Returns the flat coarse indices
-    (n,) of the slab's cells; per frame, whether each is surely occupied and surely
+    sat: summed-area tables (Fb, C*(H+1)*(W+1)) int32; active (Fb, C) bool: the views that vote.
+    Returns the flat coarse indices (n,) of the slab's cells; per frame, whether each is surely occupied and surely
     empty (Fb, n) bool; and whether each lies wholly in front of every camera (n,) bool.
     """
     dev = sat.device
@@ -503,15 +651,16 @@ def _classify_cells(rig: _Rig, sat: torch.Tensor, grid: VoxelGrid, f: int, cells
 
     # Bounds, over the cell's voxels, on each camera's seeing, outside and inside votes.
     on_image = front & ~outside  # (C, n) the reachable pixels are the clipped box
-    seen_lo = inside
-    seen_hi = ~(behind | outside)
-    out_lo = inside & empty_box  # (Fb, C, n)
+    a = active[:, :, None]  # (Fb, C, 1)
+    seen_lo = inside & a  # (Fb, C, n)
+    seen_hi = ~(behind | outside) & a
+    out_lo = inside & empty_box & a  # (Fb, C, n)
     out_hi = seen_hi & ~(on_image & full_box)
     in_hi = seen_hi & ~(on_image & empty_box)
-    need, tol = rig.needed, rig.tolerance
-    occupied = (seen_lo.sum(0) >= need) & (out_hi.sum(1) <= tol)  # (Fb, n)
+    need, tol = rig.needed(active), rig.tolerance  # (Fb, 1), int
+    occupied = (seen_lo.sum(1) >= need) & (out_hi.sum(1) <= tol)  # (Fb, n)
     # An occupied voxel has >= need seeing cameras, <= tol of them outside, so >= need - tol inside.
-    empty = (seen_hi.sum(0) < need) | (out_lo.sum(1) > tol) | (in_hi.sum(1) < need - tol)
+    empty = (seen_hi.sum(1) < need) | (out_lo.sum(1) > tol) | (in_hi.sum(1) < need - tol)
 
     ci = torch.arange(a0, a0 + nx, device=dev)[:, None, None]
     cj = torch.arange(cY, device=dev)[None, :, None]
@@ -576,6 +725,18 @@ def _check_silhouettes(cameras: Cameras, silhouettes: torch.Tensor) -> torch.Ten
     if silhouettes.dtype != torch.bool:
         raise ShapeError(f"silhouettes: expected dtype torch.bool, got {silhouettes.dtype}")
     return silhouettes if silhouettes.dim() == 4 else silhouettes[None]
+
+
+def _active(absent: torch.Tensor | None, sil: torch.Tensor) -> torch.Tensor:
+    """(F, C) bool: the views that vote in each frame of silhouettes (F, C, H, W), from absent (C,) or (F, C)."""
+    F, C = sil.shape[:2]
+    if absent is None:
+        return torch.ones(F, C, dtype=torch.bool, device=sil.device)
+    if not isinstance(absent, torch.Tensor) or absent.dtype != torch.bool:
+        raise ShapeError(f"absent: expected a bool tensor of shape ({C},) or ({F}, {C}), got "
+                         f"{absent.dtype if isinstance(absent, torch.Tensor) else type(absent).__name__}")
+    check_shape("absent", absent, (C,) if absent.dim() == 1 else (F, C))
+    return ~absent.to(sil.device).expand(F, C)
 
 
 def _prepare(cameras, silhouettes, grid, config):

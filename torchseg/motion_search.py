@@ -34,6 +34,7 @@ therefore refines 1-2 point motions last against hulls carved from the silhouett
 from __future__ import annotations
 
 import math
+import warnings
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -41,7 +42,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .errors import ConfigError, ShapeError, check_finite, check_shape
+from .errors import ConfigError, ShapeError, TorchsegWarning, check_finite, check_shape
 from .grid import VoxelGrid
 from .hull import Views
 from .motion import RigidMotion, axis_angle_to_matrix, kabsch
@@ -322,6 +323,8 @@ def robust_kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Ten
     best = int(cost.argmin())
     inliers = r[best] <= inlier_distance
     if int(inliers.sum()) < 3:
+        warnings.warn(f"robust_kabsch: no 3-point fit has 3 of the {P} points within {inlier_distance} m; "
+                      "the plain fit of all of them is used", TorchsegWarning, stacklevel=2)
         return full, torch.ones(P, dtype=torch.bool, device=source.device)
     return kabsch(source, target, w * inliers), inliers
 

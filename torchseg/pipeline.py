@@ -11,7 +11,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from pathlib import Path
+import warnings
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -21,7 +24,7 @@ import torch
 from . import clustering, hull, kinematics, segmentation, triangulation
 from .clustering import PointClusters
 from .config import Config
-from .errors import ShapeError
+from .errors import SceneError, ShapeError, TorchsegWarning
 from .grid import VoxelGrid
 from .kinematics import Kinematics
 from .scene import Scene
@@ -49,10 +52,28 @@ class RunResult:
     """per folded frame: frame, ambiguous_voxels, unassigned_voxels, segments, seconds"""
     timings: dict[str, float]
     """seconds per stage"""
+    warnings: tuple[str, ...] = ()
+    """every fault the run met and worked around (a view left out, a fallback taken), once each, in order"""
 
 
 def run(scene: Scene, config: Config | None = None, progress: Progress | None = None) -> RunResult:
-    """Segment ``scene`` into rigid segments, their motions over every frame and their joints."""
+    """Segment ``scene`` into rigid segments, their motions over every frame and their joints.
+
+    Every ``TorchsegWarning`` (and other warning from torchseg's own modules) raised on the way is
+    kept in ``RunResult.warnings`` and raised again once the run is done.
+    """
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = _run(scene, config, progress)
+    package = __file__.rsplit("/", 1)[0]
+    ours = [w for w in caught if issubclass(w.category, TorchsegWarning) or w.filename.startswith(package)]
+    for w in caught:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    messages = tuple(dict.fromkeys(str(w.message) for w in ours))
+    return dataclasses.replace(result, warnings=messages)
+
+
+def _run(scene: Scene, config: Config | None, progress: Progress | None) -> RunResult:
     if not isinstance(scene, Scene):
         raise ShapeError(f"scene: expected a torchseg.Scene, got {type(scene).__name__}")
     config = config or Config()
@@ -63,6 +84,7 @@ def run(scene: Scene, config: Config | None = None, progress: Progress | None = 
 
     with _timed(timings, "hull"):
         grid = hull.scene_grid(scene, config.hull)
+        scene = hull.screen_views(scene, grid, config.hull)  # missing and disagreeing views abstain
         hulls = hull.visual_hulls(scene, grid, config.hull)  # (F, X, Y, Z)
         grid, hulls = hull.crop_to_occupied(grid, hulls)
         fractions = hull.visual_hull_fractions(scene, grid, config.hull, hulls) if config.hull.fractions else None
@@ -84,10 +106,15 @@ def run(scene: Scene, config: Config | None = None, progress: Progress | None = 
             state = segmentation.fold_frame(state, k, hulls[k], clusters.clusters, config.segmentation, config.motion,
                                             fractions[k] if fractions is not None else None)
             if done == len(order):  # every frame's motion again, against the segments' final own voxels
-                views = hull.Views(scene.cameras, scene.silhouettes, config.hull)  # for finer hulls near segments
+                views = hull.Views(scene.cameras, scene.silhouettes, config.hull, scene.absent)  # finer hulls
                 state = segmentation.refine_history(state, config.segmentation, config.motion, views)
             history.append({"frame": k, **segmentation.counts(state), "seconds": time.perf_counter() - t0})
             progress("segmentation", done, len(order))
+        if not state.segments:
+            raise SceneError(Path(scene.path or scene.name) / "observations.csv", None,
+                             "no body segment was found: no observation point is seen by two cameras in enough "
+                             f"frames ({len(scene.point_ids)} points in the scene), and no part of the hull is "
+                             "left over to be a segment without points")
         seg = segmentation.relabel(segmentation.finish(state, F, config.segmentation))
 
     with _timed(timings, "kinematics"):

@@ -2,7 +2,8 @@
 
 Without ``--scene`` the ``arm`` preset (the original experiment) is generated and the
 run is written to ``runs/arm``. Exit codes: 0 success, 2 bad input (one line on stderr),
-130 interrupted; a failed run leaves no run folder behind.
+1 an internal error (one line; ``TORCHSEG_TRACEBACK=1`` shows the traceback), 130
+interrupted; a failed run leaves no run folder behind.
 """
 
 from __future__ import annotations
@@ -43,6 +44,16 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("torchseg: interrupted; no run folder was written", file=sys.stderr)
         return 130
+    except MemoryError as e:
+        print(f"torchseg: error: out of memory ({e}); try a larger hull.voxel_size or a smaller hull.chunk_bytes",
+              file=sys.stderr)
+        return 2
+    except Exception as e:  # noqa: BLE001 - a bug, said in one line; TORCHSEG_TRACEBACK=1 shows where
+        if os.environ.get("TORCHSEG_TRACEBACK"):
+            raise
+        print(f"torchseg: internal error (please report it, with TORCHSEG_TRACEBACK=1 for the traceback): "
+              f"{type(e).__name__}: {e}; no run folder was written", file=sys.stderr)
+        return 1
 
 
 def _main(args) -> int:

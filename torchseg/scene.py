@@ -25,7 +25,7 @@ import torch
 from PIL import Image
 
 from .cameras import DIST_LENGTHS, Cameras
-from .errors import SceneError, ShapeError, check_shape
+from .errors import SceneError, ShapeError, check_shape, plain
 
 #: FORMAT.md: a grey (or alpha) value at or above this is object.
 SILHOUETTE_THRESHOLD = 128
@@ -49,6 +49,8 @@ class Scene:
     - ``points3d`` (F, N, 3) or None: 3-D tracks given directly (``points3d.csv``), NaN
       where missing; used instead of triangulation when present.
     - ``bounds`` ((x0, y0, z0), (x1, y1, z1)) world box or None.
+    - ``absent`` (F, C) bool or None: views without a silhouette in a frame (a missing file, or one
+      ``hull.screen_views`` left out); their silhouette there is all False and they abstain.
     """
 
     name: str
@@ -62,6 +64,7 @@ class Scene:
     points3d: torch.Tensor | None = None
     bounds: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     path: Path | None = None
+    absent: torch.Tensor | None = None
 
     def __post_init__(self):
         F, C, N = self.frames, len(self.cameras), len(self.point_ids)
@@ -73,6 +76,10 @@ class Scene:
         check_shape("visible", self.visible, (F, C, N))
         if self.points3d is not None:
             check_shape("points3d", self.points3d, (F, N, 3))
+        if self.absent is not None:
+            check_shape("absent", self.absent, (F, C))
+            if self.absent.dtype != torch.bool:
+                raise ShapeError(f"absent: expected dtype torch.bool, got {self.absent.dtype}")
         if not 0 <= self.reference_frame < F:
             raise ShapeError(f"reference_frame: expected 0 <= reference_frame < {F}, got {self.reference_frame}")
         object.__setattr__(self, "point_ids", tuple(self.point_ids))
@@ -89,6 +96,7 @@ class Scene:
             uv=self.uv.to(device),
             visible=self.visible.to(device),
             points3d=None if self.points3d is None else self.points3d.to(device),
+            absent=None if self.absent is None else self.absent.to(device),
         )
 
 
@@ -103,6 +111,8 @@ def read_scene(path: str | Path, device="cpu", dtype: torch.dtype = torch.float3
     (smaller cameras padded with False), uv (F, C, N, 2) NaN where not seen, visible
     (F, C, N) and points3d (F, N, 3) NaN where missing (None without ``points3d.csv``).
     ``point_ids`` is the natural-sorted union of the ids of both CSV files (p2 < p10).
+    A silhouette file missing for a camera in some frames (not all) is recorded in ``absent``
+    (F, C) and that view abstains there (``hull.missing_silhouettes`` decides at the hull).
     Every malformed input raises ``SceneError`` naming the file and the field; reading
     writes nothing into the folder.
     """
@@ -178,9 +188,9 @@ def _read_format(root: Path, dtype: torch.dtype) -> Scene:
     for name in cameras.names:
         _check_frame_count(folder / name, frames, root / "scene.json")
     files = [[folder / name / f"{f:06d}.png" for name in cameras.names] for f in range(frames)]
-    silhouettes = _read_silhouettes(files, cameras.resolution, "calibration.json resolution")
+    silhouettes, absent = _read_silhouettes(files, cameras.resolution, "calibration.json resolution")
     points = _read_points(root, cameras.names, frames, dtype, required=True)
-    return _assemble(root, meta, frames, cameras, silhouettes, points)
+    return _assemble(root, meta, frames, cameras, silhouettes, points, absent)
 
 
 def _is_ama(root: Path) -> bool:
@@ -222,19 +232,19 @@ def _read_ama(root: Path, dtype: torch.dtype) -> Scene:
     resolution = [_image_size(files[0][j]) for j in range(len(numbers))]
     cameras = _cameras_from_projections(torch.from_numpy(P), names, resolution, torch.zeros(len(names), 5))
     cameras = cameras.to(dtype=dtype)
-    silhouettes = _read_silhouettes(files, cameras.resolution, f"the size of {files[0][0].name}")
+    silhouettes, absent = _read_silhouettes(files, cameras.resolution, f"the size of {files[0][0].name}")
     points = _read_points(root, cameras.names, frames, dtype, required=False)
-    return _assemble(root, meta, frames, cameras, silhouettes, points)
+    return _assemble(root, meta, frames, cameras, silhouettes, points, absent)
 
 
-def _assemble(root, meta: _Meta, frames: int, cameras: Cameras, silhouettes, points: _Points) -> Scene:
+def _assemble(root, meta: _Meta, frames: int, cameras: Cameras, silhouettes, points: _Points, absent) -> Scene:
     if not meta.reference_frame < frames:
         raise SceneError(root / "scene.json", "reference_frame",
                          f"expected 0 <= reference_frame < frames = {frames}, got {meta.reference_frame}")
     return Scene(
         name=meta.name, frames=frames, reference_frame=meta.reference_frame, cameras=cameras,
         silhouettes=silhouettes, point_ids=points.point_ids, uv=points.uv, visible=points.visible,
-        points3d=points.points3d, bounds=meta.bounds, path=root,
+        points3d=points.points3d, bounds=meta.bounds, path=root, absent=absent,
     )
 
 
@@ -490,12 +500,17 @@ def _check_exists(files: Sequence[Path]) -> None:
                          f"missing image: one PNG per camera and frame is required{why}{more}")
 
 
-def _read_silhouettes(files: list[list[Path]], resolution, size_source: str) -> torch.Tensor:
-    """(F, C, H, W) bool from ``files[f][c]``, each of its camera's (width, height), padded with False."""
+def _read_silhouettes(files: list[list[Path]], resolution,
+                      size_source: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(F, C, H, W) bool from ``files[f][c]``, each of its camera's (width, height), padded with False, and
+    the (F, C) bool mask of the missing files (None if none is). A camera without any file is an error."""
     F, C = len(files), len(resolution)
     H, W = max(h for _, h in resolution), max(w for w, _ in resolution)
-    jobs = [(f, c) for f in range(F) for c in range(C)]
-    _check_exists([files[f][c] for f, c in jobs])
+    missing = np.array([[not files[f][c].is_file() for c in range(C)] for f in range(F)], dtype=bool).reshape(F, C)
+    for c in range(C):
+        if missing[:, c].all():
+            _check_exists([files[f][c] for f in range(F)])
+    jobs = [(f, c) for f in range(F) for c in range(C) if not missing[f, c]]
     out = np.zeros((F, C, H, W), dtype=bool)
 
     def load(job):
@@ -505,7 +520,7 @@ def _read_silhouettes(files: list[list[Path]], resolution, size_source: str) -> 
 
     with ThreadPoolExecutor(PNG_WORKERS) as pool:
         list(pool.map(load, jobs))  # re-raises the first failure in job order
-    return torch.from_numpy(out)
+    return torch.from_numpy(out), (torch.from_numpy(missing) if missing.any() else None)
 
 
 def _read_mask(file: Path, size: tuple[int, int], size_source: str) -> np.ndarray:
@@ -609,7 +624,7 @@ def _first_bad(table: _Table, column: str, bad: np.ndarray, message: str) -> Non
         r = int(np.argmax(bad))
         value = table.columns[column][r]
         raise SceneError(table.file, column,
-                         f"line {table.lines[r]} (data row {r + 1}): {message}, got {value!r}")
+                         f"line {table.lines[r]} (data row {r + 1}): {message}, got {plain(value)}")
 
 
 def _frame_column(table: _Table, frames: int) -> np.ndarray:
@@ -742,8 +757,10 @@ def _write_silhouettes(scene: Scene, folder: Path) -> None:
         image = Image.fromarray(masks[f, c, :h, :w].astype(np.uint8) * 255, mode="L")
         image.save(folder / names[c] / f"{f:06d}.png")
 
+    absent = None if scene.absent is None else scene.absent.cpu()
+    jobs = [(f, c) for f in range(scene.frames) for c in range(len(names)) if absent is None or not absent[f, c]]
     with ThreadPoolExecutor(PNG_WORKERS) as pool:
-        list(pool.map(save, [(f, c) for f in range(scene.frames) for c in range(len(names))]))
+        list(pool.map(save, jobs))
 
 
 def _write_observations(scene: Scene, file: Path) -> None:

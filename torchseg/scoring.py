@@ -36,7 +36,7 @@ import weakref
 import torch
 import torch.nn.functional as F
 
-from .errors import ConfigError, ShapeError, check_finite, check_shape
+from .errors import ConfigError, ShapeError, TorchsegWarning, check_finite, check_shape
 
 MODES = ("nearest", "trilinear")
 BACKENDS = ("eager", "compiled")
@@ -348,6 +348,7 @@ def _nearest_compiled(region: ScoredRegion, A: torch.Tensor) -> torch.Tensor | N
         out = [_compiled["fn"](Ap[s:s + c].clone(), D, w, v, tg.table, hi, strides) for s in range(0, Kp, c)]
     except Exception as error:  # noqa: BLE001 - any compiler failure falls back to eager
         _compiled["failed"] = True
-        warnings.warn(f"score_rigid_motions: torch.compile failed ({error!r}); using the eager backend", stacklevel=3)
+        warnings.warn(f"score_rigid_motions: torch.compile failed ({error!r}); the eager backend scores from now on "
+                      "(same scores, slower)", TorchsegWarning, stacklevel=3)
         return None
     return torch.cat(out)[:K]

@@ -25,11 +25,12 @@ observation points) joins the accumulation with its full history.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import torch
 
-from .errors import ConfigError
+from .errors import ConfigError, TorchsegWarning
 from .grid import VoxelGrid
 from .hull import Views
 from .labelling import connected_components
@@ -492,6 +493,8 @@ def _region(state, seg: Segment, config, motion_config) -> torch.Tensor:
             return state.hull_points[near]
     if seg.origin is not None:
         return state.hull_points[seg.origin]
+    warnings.warn(f"segmentation: segment {seg.id} has no voxels of its own, no point on the hull and no origin "
+                  "region; its motion is scored against the whole hull", TorchsegWarning, stacklevel=2)
     return state.hull_points
 
 
@@ -659,6 +662,8 @@ def _connected_to(state, keep: torch.Tensor, seeds: torch.Tensor, config) -> tor
     if hit.numel() == 0:  # the seeds were all rejected: keep the largest component
         sizes = torch.bincount(labels, minlength=n + 1)
         sizes[0] = 0
+        warnings.warn(f"segmentation: no seed voxel of a segment passed the consistency test; kept its largest "
+                      f"component ({int(sizes.max())} voxels), which may hold another's", TorchsegWarning, stacklevel=2)
         return labels == sizes.argmax()
     chosen = torch.zeros(n + 1, dtype=torch.bool, device=keep.device)
     chosen[hit] = True

@@ -53,6 +53,7 @@ def write_report(
     names: Mapping[int, str] | None = None,
     centroids: torch.Tensor | None = None,
     config: ReportConfig | None = None,
+    warnings: Sequence[str] = (),
 ) -> Path:
     """Write the run's report.html at ``path`` (one self-contained page); returns ``path``.
 
@@ -63,7 +64,8 @@ def write_report(
     is shown as the animation, paths under ``overlays/`` as the camera gallery); joints:
     joints.json content; accuracy: optional ground-truth scores {name: number or dict};
     names: {segment id: name}; centroids: (S, 3) segment centroids at the reference frame,
-    which the translation plot follows (else the world origin is followed).
+    which the translation plot follows (else the world origin is followed); warnings: the
+    faults the run met and worked around (``RunResult.warnings``), listed under the summary.
     """
     config = config or ReportConfig()
     ids = [int(v) for v in (segment_ids.tolist() if isinstance(segment_ids, torch.Tensor) else segment_ids)]
@@ -79,6 +81,7 @@ def write_report(
 
     sections = [
         _summary_section(summary),
+        _warnings_section(warnings),
         _pictures_section(images),
         _section("Ambiguous region over the sequence", _history_plot(history, w, h) + _history_table(history),
                  "Voxels claimed by two or more segments (ambiguous) and by none (unassigned) after each frame "
@@ -245,6 +248,14 @@ def _summary_section(summary: Mapping[str, object]) -> str:
         for k, v in summary.items()
     )
     return _section("Summary", f'<div class="cards">\n{cards}\n</div>')
+
+
+def _warnings_section(warnings: Sequence[str]) -> str:
+    if not warnings:
+        return ""
+    items = "\n".join(f"<li>{_e(w)}</li>" for w in warnings)
+    return _section("Warnings", f"<ul>\n{items}\n</ul>",
+                    "Faults in the input that the run worked around; the results they touch deserve a check.")
 
 
 def _pictures_section(images: Mapping[str, str]) -> str:

@@ -59,7 +59,8 @@ def segments_json(result) -> dict:
         segments.append({"id": sid, "name": names[s], "points": [scene.point_ids[i] for i in seg.segment_points[s]],
                          "voxels": counts[s], "skipped_frames": list(seg.skipped[s]), "motion": motion})
     return {"reference_frame": scene.reference_frame, "frames": list(range(scene.frames)), "segments": segments,
-            "unassigned_voxels": seg.unassigned_voxels, "ambiguous_voxels": seg.ambiguous_voxels}
+            "unassigned_voxels": seg.unassigned_voxels, "ambiguous_voxels": seg.ambiguous_voxels,
+            "warnings": list(result.warnings)}
 
 
 def _write_all(result, root: Path, accuracy, progress) -> None:
@@ -132,7 +133,8 @@ def _write_all(result, root: Path, accuracy, progress) -> None:
         table = None if accuracy is None else accuracy_table(accuracy)
         write_report(root / "report.html", summary=summary(result), history=list(result.history), motions=motions,
                      segment_ids=seg.segment_ids, timings=result.timings, images=images, joints=joints,
-                     accuracy=table, names=names, centroids=result.kinematics.centroids.float())
+                     accuracy=table, names=names, centroids=result.kinematics.centroids.float(),
+                     warnings=result.warnings)
         progress("report")
 
 
@@ -146,6 +148,7 @@ def summary(result) -> dict:
         "voxel size (m)": result.grid.voxel_size, "hull voxels (reference)": hull_voxels,
         "segments": len(seg.segment_ids), "ambiguous voxels": seg.ambiguous_voxels,
         "unassigned voxels": seg.unassigned_voxels, "seconds": round(sum(result.timings.values()), 2),
+        "warnings": len(result.warnings),
     }
 
 

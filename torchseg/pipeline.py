@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from pathlib import Path
 import warnings
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 

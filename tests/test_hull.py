@@ -512,3 +512,104 @@ def test_scene_grid():
         scene_grid(syn.scene.cameras)
     with pytest.raises(ShapeError, match="Scene"):
         visual_hulls(syn.scene.silhouettes, syn.grid())
+
+
+# capture faults ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("rule", RULES[::2], ids=[RULE_ID.format(**r) for r in RULES[::2]])
+def test_an_absent_view_is_a_camera_left_out(rule):
+    """A view marked absent in a frame carves exactly as if that camera were not in the rig there,
+    on every path: dense, coarse to fine, fractions and boxes."""
+    cams = ring_cameras(C=5, dist=DIST)
+    grid = VoxelGrid((-0.3, -0.25, -0.3), 0.025, (25, 21, 25))
+    sil = torch.stack([blob_silhouettes(cams, seed=s, speckle=0.02) for s in range(3)])  # (3, 5, H, W)
+    absent = torch.zeros(3, 5, dtype=torch.bool)
+    absent[0, 1] = absent[2, 3] = absent[2, 4] = True
+    config = HullConfig(coarse_factor=4, **rule)
+    got = carve(cams, sil, grid, config, absent)
+    assert torch.equal(got, carve_dense(cams, sil, grid, config, absent))
+    for f in range(3):
+        keep = (~absent[f]).nonzero()[:, 0].tolist()
+        want = carve_dense(cams.select(keep), sil[f, keep], grid, config)
+        assert torch.equal(got[f], want), f
+    frac = occupancy_fractions(cams, sil, grid, config, supersample=1, absent=absent)
+    assert torch.equal(frac, got.float())
+    box, occ = Views(cams, sil, config, absent).carve_box(2, grid, (3, 3, 3), (15, 12, 14), 2)
+    keep = (~absent[2]).nonzero()[:, 0].tolist()
+    assert torch.equal(occ, carve_dense(cams.select(keep), sil[2, keep], box, config))
+    assert bool(got[0].any()) and not torch.equal(got[0], carve_dense(cams, sil[0], grid, config))
+
+
+@pytest.fixture(scope="module")
+def arm_small():
+    from torchseg.synthetic import make_scene
+
+    syn = make_scene("arm", "small")
+    config = HullConfig(voxel_size=syn.voxel_size)
+    return syn.scene, scene_grid(syn.scene, config), config
+
+
+def _iou(a, b):
+    return float((a & b).sum()) / float((a | b).sum())
+
+
+def test_screen_views_leaves_out_a_lost_or_cut_mask_and_warns(arm_small):
+    import dataclasses
+
+    from torchseg.errors import TorchsegWarning
+    from torchseg.hull import screen_views
+
+    scene, grid, config = arm_small
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a clean scene: nothing is left out, nothing said
+        assert screen_views(scene, grid, config).absent is None
+    clean = visual_hulls(scene, grid, config)
+    sil = scene.silhouettes.clone()
+    sil[3, 2] = False  # the segmenter lost the object in one view
+    cols = sil[5, 6].any(0).nonzero()[:, 0]
+    sil[5, 6, :, int(cols.float().mean()):] = False  # and cut it in half in another
+    bad = dataclasses.replace(scene, silhouettes=sil)
+    with pytest.raises(SceneError, match=r"empty in 1 of 11 frames \(3\).*\(cam02\)"):  # without the screen
+        visual_hulls(bad, grid, config)
+    with pytest.warns(TorchsegWarning) as record:
+        screened = screen_views(bad, grid, config)
+    assert screened.absent.nonzero().tolist() == [[3, 2], [5, 6]]
+    messages = [str(w.message) for w in record]
+    assert any("'cam02' left out of frame 3" in m and "100%" in m for m in messages)
+    hulls = visual_hulls(screened, grid, config)
+    for f in (3, 5):  # one view fewer carves a little less, nowhere near the lost or cut limb
+        assert _iou(hulls[f], clean[f]) > 0.9 and bool((hulls[f] >= clean[f]).all())
+    assert torch.equal(hulls[0], clean[0])
+
+
+def test_screen_views_refuses_too_many_missing_views_naming_them(arm_small):
+    import dataclasses
+
+    from torchseg.hull import screen_views
+
+    scene, grid, config = arm_small
+    absent = torch.zeros(scene.frames, len(scene.cameras), dtype=torch.bool)
+    absent[4, 1] = absent[4, 7] = True
+    missing = dataclasses.replace(scene, absent=absent, silhouettes=scene.silhouettes & ~absent[..., None, None])
+    with pytest.raises(SceneError, match=r"2 silhouettes missing in frame 4 .*cam01, cam07.*max_absent_views = 1"):
+        screen_views(missing, grid, config)
+    with pytest.warns(UserWarning, match="'cam07' missing in frame 4: that view abstains"):
+        assert screen_views(missing, grid, dataclasses.replace(config, max_absent_views=2)).absent.sum() == 2
+
+
+def test_empty_hull_and_over_budget_grid_are_refused(arm_small):
+    import dataclasses
+
+    scene, grid, config = arm_small
+    empty = dataclasses.replace(scene, silhouettes=torch.zeros_like(scene.silhouettes))
+    with pytest.raises(SceneError, match=r"empty in 11 of 11 frames .*all of the 8 silhouettes of frame 0 hold no"):
+        visual_hulls(empty, grid, config)
+    fine = dataclasses.replace(config, voxel_size=0.0002)
+    with pytest.raises(ConfigError) as e:
+        scene_grid(scene, fine)
+    fits = float(str(e.value).split("a voxel_size of ")[1].split(" m")[0])
+    assert "GiB" in str(e.value) and fits > 0.0002
+    numel = scene_grid(scene, dataclasses.replace(config, voxel_size=fits)).numel
+    assert numel * scene.frames * 5 <= config.max_grid_bytes  # the size it names fits
+    assert numel * scene.frames * 5 > 0.5 * config.max_grid_bytes  # and is not far too coarse

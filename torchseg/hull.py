@@ -75,7 +75,7 @@ class HullConfig:
     """The pipeline also carves every voxel's inside fraction, and the motion searches score against it."""
     missing_silhouettes: str = "abstain"
     """A missing silhouette file: "abstain" (that view does not vote in that frame, with a warning) or "error"."""
-    disagreement: float = 0.5
+    disagreement: float = 0.4
     """A view whose mask rejects this share of the hull the other views agree on is left out of that frame, with a
     warning (a mask the segmenter lost the object in); 1 turns the check off."""
     max_absent_views: int = 1
@@ -290,10 +290,11 @@ def screen_views(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(
     A view disagrees when its mask rejects at least ``config.disagreement`` of the voxels the other
     views agree on (the hull carved with one more disagreeing view allowed, ``k + 1`` of C) that it
     sees: a mask the segmenter lost the object in, or cut, while the other views see the whole object.
-    A boundary a pixel or two off rejects only a thin shell. Views absent already (a missing
-    silhouette file) count with them; more than ``config.max_absent_views`` in one frame raises
-    ``SceneError`` naming the cameras and frames. With ``missing_silhouettes = "error"`` a missing
-    file raises instead (FORMAT.md's strict reading).
+    A boundary a pixel or two off rejects only a thin shell. At most ``config.max_absent_views``
+    views are left out of a frame, counting those absent already (missing silhouette files),
+    the worst first; more missing files than that in one frame raise ``SceneError`` naming
+    the cameras and frames, and so does any missing file under ``missing_silhouettes =
+    "error"`` (FORMAT.md's strict reading).
     """
     if not isinstance(scene, Scene):
         raise ShapeError(f"scene: expected a torchseg.Scene, got {type(scene).__name__}")
@@ -305,27 +306,28 @@ def screen_views(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(
         raise SceneError(_folder(scene, "silhouettes") / scene.cameras.names[c] / f"{f:06d}.png", "silhouettes",
                          f"missing image ({int(absent.sum())} in all; hull.missing_silhouettes = \"abstain\" "
                          "lets a missing view abstain)")
-    if config.disagreement < 1 and C > 2:
+    over = (absent.sum(1) > config.max_absent_views).nonzero()[:, 0].tolist()
+    if over:
+        cams = sorted({scene.cameras.names[c] for f in over for c in absent[f].nonzero()[:, 0].tolist()})
+        raise SceneError(_folder(scene, "silhouettes"), "silhouettes",
+                         f"{int(absent[over[0]].sum())} silhouettes missing in frame {over[0]} ({len(over)} such "
+                         f"frames: {_frames(over)}; cameras {', '.join(cams)}), over hull.max_absent_views = "
+                         f"{config.max_absent_views}")
+    for f, c in absent.nonzero().tolist():
+        warnings.warn(f"hull: silhouette of camera {scene.cameras.names[c]!r} missing in frame {f}: that view "
+                      "abstains", TorchsegWarning, stacklevel=2)
+    room = config.max_absent_views - absent.sum(1)  # (F,) views each frame may still leave out
+    if config.disagreement < 1 and C > 2 and bool((room > 0).any()):
         loose = replace(config, max_disagreeing_views=config.max_disagreeing_views + 1)
         agreed = carve(scene.cameras, scene.silhouettes, grid, loose, absent)  # (F, X, Y, Z)
-        share = _rejected_share(scene, grid, agreed, absent, loose)  # (F, C)
-        dropped = (share >= config.disagreement) & ~absent
+        share = _rejected_share(scene, grid, agreed, absent, loose)  # (F, C), 0 where absent
+        rank = share.argsort(1, descending=True).argsort(1)  # (F, C) 0 for the worst view
+        dropped = (share >= config.disagreement) & (rank < room[:, None])
         for f, c in dropped.nonzero().tolist():
             warnings.warn(f"hull: camera {scene.cameras.names[c]!r} left out of frame {f}: its silhouette rejects "
                           f"{100 * float(share[f, c]):.0f}% of the hull the other views agree on", TorchsegWarning,
                           stacklevel=2)
         absent |= dropped
-    missing = scene.absent if scene.absent is not None else torch.zeros_like(absent)
-    for f, c in missing.nonzero().tolist():
-        warnings.warn(f"hull: silhouette of camera {scene.cameras.names[c]!r} missing in frame {f}: that view "
-                      "abstains", TorchsegWarning, stacklevel=2)
-    over = (absent.sum(1) > config.max_absent_views).nonzero()[:, 0].tolist()
-    if over:
-        cams = sorted({scene.cameras.names[c] for f in over for c in absent[f].nonzero()[:, 0].tolist()})
-        raise SceneError(_folder(scene, "silhouettes"), "silhouettes",
-                         f"{int(absent[over[0]].sum())} views missing or disagreeing with the rest in frame "
-                         f"{over[0]} ({len(over)} such frames: {_frames(over)}; cameras {', '.join(cams)}), over "
-                         f"hull.max_absent_views = {config.max_absent_views}")
     return replace(scene, absent=absent if bool(absent.any()) else None)
 
 

@@ -594,8 +594,9 @@ def test_screen_views_refuses_too_many_missing_views_naming_them(arm_small):
     missing = dataclasses.replace(scene, absent=absent, silhouettes=scene.silhouettes & ~absent[..., None, None])
     with pytest.raises(SceneError, match=r"2 silhouettes missing in frame 4 .*cam01, cam07.*max_absent_views = 1"):
         screen_views(missing, grid, config)
-    with pytest.warns(UserWarning, match="'cam07' missing in frame 4: that view abstains"):
+    with pytest.warns(UserWarning) as record:
         assert screen_views(missing, grid, dataclasses.replace(config, max_absent_views=2)).absent.sum() == 2
+    assert sorted(str(w.message).split("'")[1] for w in record) == ["cam01", "cam07"]
 
 
 def test_empty_hull_and_over_budget_grid_are_refused(arm_small):

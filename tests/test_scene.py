@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
+import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from PIL import Image
 
 from torchseg.cameras import Cameras, look_at
@@ -781,3 +785,121 @@ def test_synthetic_scene_round_trip(tmp_path):
     assert (root / "ground_truth").is_dir()
     assert_scenes_equal(syn.scene, back)
     assert back.silhouettes.any() and back.visible.any()
+
+
+# fuzzing the reader ---------------------------------------------------------------------------
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers(-3, 12) | st.sampled_from([2**31, -(2**63), 10**12])
+    | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=6),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=4), inner, max_size=3),
+    max_leaves=8)
+_DELETE = object()
+_CAMERA_KEYS = ("name", "resolution", "K", "R", "t", "distCoef", "P")
+_SCENE_KEYS = ("name", "frames", "reference_frame", "bounds")
+_FILES = ("scene.json", "calibration.json", "observations.csv")
+_DAMAGE = st.one_of(
+    st.tuples(st.just("camera"), st.integers(0, 2), st.sampled_from(_CAMERA_KEYS), st.just(_DELETE) | _JSON),
+    st.tuples(st.just("entry"), st.integers(0, 2), st.sampled_from(("K", "R", "t")), st.integers(0, 8),
+              st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=3)),
+    st.tuples(st.just("scene"), st.sampled_from(_SCENE_KEYS), st.just(_DELETE) | _JSON),
+    st.tuples(st.just("cell"), st.integers(0, 40), st.integers(0, 6), st.text(max_size=6)),
+    st.tuples(st.just("row"), st.integers(0, 40), st.sampled_from(("drop", "extra", "delete", "duplicate"))),
+    st.tuples(st.just("png"), st.integers(0, 5), st.sampled_from(("truncate", "garbage", "size", "delete", "I;16",
+                                                                   "jpeg"))),
+    st.tuples(st.just("file"), st.sampled_from(_FILES), st.binary(max_size=24) | st.just(_DELETE)),
+)
+
+
+@pytest.fixture(scope="module")
+def fuzz_base(tmp_path_factory):
+    return tiny_raw().write(tmp_path_factory.mktemp("fuzz") / "base")
+
+
+def _damage(root: Path, damage) -> None:
+    kind = damage[0]
+    if kind in ("camera", "entry"):
+        cal = json.loads((root / "calibration.json").read_text())
+        cam = cal["cameras"][damage[1] % len(cal["cameras"])]
+        if kind == "camera":
+            _, _, key, value = damage
+            if value is _DELETE:
+                cam.pop(key, None)
+            else:
+                cam[key] = value
+        else:
+            _, _, key, index, value = damage
+            flat = np.asarray(cam[key], dtype=object).reshape(-1)
+            flat[index % flat.size] = value
+            cam[key] = flat.reshape(np.shape(cam[key])).tolist()
+        (root / "calibration.json").write_text(json.dumps(cal))
+    elif kind == "scene":
+        _, key, value = damage
+        data = json.loads((root / "scene.json").read_text())
+        if value is _DELETE:
+            data.pop(key, None)
+        else:
+            data[key] = value
+        (root / "scene.json").write_text(json.dumps(data))
+    elif kind in ("cell", "row"):
+        lines = (root / "observations.csv").read_text().splitlines()
+        r = 1 + damage[1] % (len(lines) - 1)
+        cells = lines[r].split(",")
+        if kind == "cell":
+            cells[damage[2] % len(cells)] = damage[3].replace("\n", " ")
+            lines[r] = ",".join(cells)
+        elif damage[2] == "drop":
+            lines[r] = ",".join(cells[:-1])
+        elif damage[2] == "extra":
+            lines[r] = lines[r] + ",1"
+        elif damage[2] == "duplicate":
+            lines.append(lines[r])
+        else:
+            del lines[r]
+        (root / "observations.csv").write_text("\n".join(lines) + "\n")
+    elif kind == "png":
+        files = sorted((root / "silhouettes").rglob("*.png"))
+        file = files[damage[1] % len(files)]
+        how = damage[2]
+        if how == "truncate":
+            file.write_bytes(file.read_bytes()[:40])
+        elif how == "garbage":
+            file.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(64)))
+        elif how == "size":
+            Image.new("L", (5, 4)).save(file)
+        elif how == "delete":
+            file.unlink()
+        elif how == "I;16":
+            Image.new("I;16", Image.open(file).size).save(file)
+        else:
+            Image.open(file).convert("RGB").save(file, format="JPEG")
+    else:
+        _, name, content = damage
+        if content is _DELETE:
+            (root / name).unlink()
+        else:
+            (root / name).write_bytes(content)
+
+
+@settings(max_examples=500, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(damage=_DAMAGE)
+def test_damaged_scene_is_read_or_refused_naming_file_and_field(fuzz_base, damage):
+    """Any one damage to a small scene folder: read_scene either reads it or raises the project's own
+    SceneError, which names a file inside the folder (and a field, unless the whole file is bad);
+    never another exception, and the folder is left as it was."""
+    root = fuzz_base.parent / f"case-{uuid.uuid4().hex[:8]}"
+    shutil.copytree(fuzz_base, root)
+    try:
+        _damage(root, damage)
+        before = snapshot(root)
+        try:
+            read_scene(root)
+        except SceneError as e:
+            where = Path(e.path)
+            assert where == root or root in where.parents, (damage, str(e))
+            assert str(e).startswith(e.path) and "np." not in str(e), (damage, str(e))
+            whole_file = where.name in (*_FILES, "points3d.csv") or where == root
+            assert e.field is not None or whole_file, (damage, str(e))
+        assert snapshot(root) == before, damage
+    finally:
+        shutil.rmtree(root)

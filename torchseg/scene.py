@@ -185,8 +185,10 @@ def _read_format(root: Path, dtype: torch.dtype) -> Scene:
     cameras = _read_calibration_json(root / "calibration.json", dtype)
     frames = meta.frames
     folder = root / "silhouettes"
-    for name in cameras.names:
-        _check_frame_count(folder / name, frames, root / "scene.json")
+    last = max(_check_frame_count(folder / name, frames, root / "scene.json") for name in cameras.names)
+    if last < frames - 1:  # the last frames have no image in any camera: scene.json and the images disagree
+        raise SceneError(root / "scene.json", "frames", f"scene.json says frames = {frames} but no camera folder "
+                                                        f"under silhouettes/ holds an image of frame {last + 1}")
     files = [[folder / name / f"{f:06d}.png" for name in cameras.names] for f in range(frames)]
     silhouettes, absent = _read_silhouettes(files, cameras.resolution, "calibration.json resolution")
     points = _read_points(root, cameras.names, frames, dtype, required=True)
@@ -457,10 +459,11 @@ def _read_pmat_files(folder: Path) -> tuple[list[int], np.ndarray]:
 
 # silhouettes -----------------------------------------------------------------------
 
-def _check_frame_count(folder: Path, frames: int, scene_json: Path) -> None:
-    """A camera folder holding frame numbers >= ``frames`` means scene.json and the images disagree."""
+def _check_frame_count(folder: Path, frames: int, scene_json: Path) -> int:
+    """A camera folder holding frame numbers >= ``frames`` means scene.json and the images disagree;
+    returns the last frame number it holds (-1 for none)."""
     if not folder.is_dir():
-        return
+        return -1
     matches = (re.fullmatch(r"(\d+)\.png", e.name) for e in os.scandir(folder))
     indices = [(int(m.group(1)), m.group(0)) for m in matches if m]
     beyond = [(i, n) for i, n in indices if i >= frames]
@@ -468,6 +471,7 @@ def _check_frame_count(folder: Path, frames: int, scene_json: Path) -> None:
         i, n = min(beyond)
         raise SceneError(scene_json, "frames", f"silhouettes/{folder.name}/ holds {n} (frame {i}) but "
                                                f"scene.json says frames = {frames}")
+    return max((i for i, _ in indices), default=-1)
 
 
 def _ama_silhouette_files(folder: Path) -> dict[tuple[int, int], Path]:
@@ -507,9 +511,12 @@ def _read_silhouettes(files: list[list[Path]], resolution,
     F, C = len(files), len(resolution)
     H, W = max(h for _, h in resolution), max(w for w, _ in resolution)
     missing = np.array([[not files[f][c].is_file() for c in range(C)] for f in range(F)], dtype=bool).reshape(F, C)
-    for c in range(C):
+    for c in range(C):  # a camera without any image, or a frame without any, is a setup error, not a lost view
         if missing[:, c].all():
             _check_exists([files[f][c] for f in range(F)])
+    for f in range(F):
+        if missing[f].all():
+            _check_exists(files[f])
     jobs = [(f, c) for f in range(F) for c in range(C) if not missing[f, c]]
     out = np.zeros((F, C, H, W), dtype=bool)
 

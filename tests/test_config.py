@@ -42,6 +42,10 @@ def test_round_trip_through_toml(tmp_path):
     ("hull.min_views=two", "expected int"),
     ("segmentation.refine_motions=sometimes", "expected one of"),
     ("device=tpu", "device"),
+    ("device=5", "device: expected str, got 5"),  # the type is checked against the field, before any use
+    ("output.frame_time=0", r"output.frame_time: expected a finite number > 0, got 0.0"),
+    ("output.report=1", "output.report: expected bool, got 1"),
+    ("hull.max_absent_views=1.5", "expected int, got 1.5"),
     ("novalue", "section.key=value"),
 ])
 def test_bad_settings_are_refused(override, message):
@@ -56,3 +60,19 @@ def test_bad_files_are_refused(tmp_path):
     bad.write_text("[hull\nvoxel_size = 1")
     with pytest.raises(ConfigError, match="not valid TOML"):
         config_module.load(bad)
+
+
+def test_numbers_are_printed_plainly():
+    import numpy as np
+
+    from torchseg.errors import check_number
+
+    with pytest.raises(ConfigError, match=r"x: expected a finite number > 0, got 'abc'$"):
+        check_number("x", np.str_("abc"), above=0)
+    with pytest.raises(ConfigError, match=r"x: expected an integer >= 1 and <= 3, got 4$"):
+        check_number("x", np.int64(4), integer=True, minimum=1, maximum=3)
+    with pytest.raises(ConfigError, match="got nan"):
+        check_number("x", float("nan"))
+    with pytest.raises(ConfigError, match="device: expected one of"):
+        config_module.Config(device=5)
+    check_number("x", 2, integer=True, minimum=1, maximum=3)  # in range: no error

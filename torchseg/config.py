@@ -67,8 +67,8 @@ class Config:
     output: OutputConfig = field(default_factory=OutputConfig)
 
     def __post_init__(self):
-        if self.device.split(":")[0] not in DEVICES:
-            raise ConfigError(f"device: expected one of {list(DEVICES)}, got {self.device!r}")
+        if not isinstance(self.device, str) or self.device.split(":")[0] not in DEVICES:
+            raise ConfigError(f"device: expected one of {list(DEVICES)}, got {plain(self.device)}")
 
 
 def sections() -> dict[str, type]:

@@ -79,13 +79,17 @@ def test_interrupted_run_leaves_nothing(scene_dir, tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_interrupted_overwrite_keeps_the_old_run(scene_dir, run_dir, tmp_path, monkeypatch):
+def test_interrupted_overwrite_keeps_the_old_run(scene_dir, run_dir, tmp_path, monkeypatch, capsys):
     from torchseg.outputs import report
 
     monkeypatch.setattr(report, "write_report", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("disk full")))
     copy = tmp_path / "old"
     shutil.copytree(run_dir, copy)
-    with pytest.raises(RuntimeError):
+    assert cli.main(["--scene", str(scene_dir), "--out", str(copy), "--overwrite", *QUICK, *NO_PICTURES]) == 1
+    err = capsys.readouterr().err.strip().splitlines()  # one line, no traceback
+    assert len(err) == 1 and "internal error" in err[0] and "RuntimeError: disk full" in err[0], err
+    monkeypatch.setenv("TORCHSEG_TRACEBACK", "1")  # where it came from, on demand
+    with pytest.raises(RuntimeError, match="disk full"):
         cli.main(["--scene", str(scene_dir), "--out", str(copy), "--overwrite", *QUICK, *NO_PICTURES])
     assert (copy / "segments.json").read_text() == (run_dir / "segments.json").read_text()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["old"]

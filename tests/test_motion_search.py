@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchseg.errors import ConfigError, ShapeError
+from torchseg.errors import ConfigError, ShapeError, TorchsegWarning
 from torchseg.grid import VoxelGrid
 from torchseg.hull import Views
 from torchseg.motion import RigidMotion, axis_angle_to_matrix, kabsch, motion_error, rotation_angle
@@ -65,6 +65,17 @@ def test_robust_kabsch_survives_one_wrong_point():
     assert inliers.tolist() == [True, True, False, True, True, True]
     assert float(plain_rot) > 5 * DEG  # the outlier does spoil plain Kabsch
     assert float(rot) < 0.1 * DEG and float(trans) < 1e-3
+
+
+def test_robust_kabsch_says_when_it_falls_back_to_the_plain_fit():
+    """Points that agree with no 3-point fit: the plain fit of all of them, said in a TorchsegWarning."""
+    g = torch.Generator().manual_seed(2)
+    src = torch.randn(6, 3, generator=g, dtype=torch.float64) * 0.2
+    dst = torch.randn(6, 3, generator=g, dtype=torch.float64) * 0.2  # unrelated to src
+    with pytest.warns(TorchsegWarning, match="robust_kabsch: no 3-point fit has 3 of the 6 points"):
+        motion, inliers = robust_kabsch(src, dst, inlier_distance=0.001)
+    assert bool(inliers.all())
+    torch.testing.assert_close(motion.R, kabsch(src, dst).R)
 
 
 def test_robust_kabsch_bad_inputs():

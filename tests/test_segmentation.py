@@ -297,3 +297,16 @@ def test_refine_history_with_views_refines_the_point_segments_on_finer_hulls(mon
         assert state.segments[0].motions[f] is a_before[f]  # 3 points: fixed by them
         assert float((b.motions[f].t - b_before[f].t)[2]) > 0.5e-3  # the finer refinement's motion, kept
         assert 0 < b.scores[f] <= 1 and b.scores[f] != 0.5
+
+
+def test_no_surviving_seed_keeps_the_largest_component_and_says_so():
+    from torchseg.errors import TorchsegWarning
+
+    state, ref_hull, hulls, truth = _bars_state()
+    x = state.hull_index[:, 0]
+    keep = (x <= 3) | (x >= 8)  # two pieces of the bars, the second larger
+    seeds = (x >= 4) & (x <= 7)  # every seed voxel outside them
+    with pytest.warns(TorchsegWarning, match="no seed voxel of a segment passed"):
+        got = segmentation._connected_to(state, keep, seeds, SegmentationConfig())
+    sizes = [int(((x <= 3) & keep).sum()), int(((x >= 8) & keep).sum())]
+    assert torch.equal(got, (x >= 8) if sizes[1] > sizes[0] else (x <= 3))

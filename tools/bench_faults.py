@@ -145,7 +145,8 @@ def _wrong_motions(result, truth) -> int:
         overlap = [int((own & (seg.resolved.cpu() == sid)).sum()) for sid in seg.segment_ids]
         k = max(range(len(overlap)), key=overlap.__getitem__)
         centre = grid.index_to_world(own.nonzero().double()).mean(0)
-        rot, _ = motion_error(seg.motions[k].to("cpu", torch.float64), truth.motions[s - 1].to(dtype=torch.float64), centre)
+        true = truth.motions[s - 1].to(dtype=torch.float64)
+        rot, _ = motion_error(seg.motions[k].to("cpu", torch.float64), true, centre)
         wrong += int((rot > math.radians(WRONG_DEG)).sum())
     return wrong
 

@@ -6,7 +6,9 @@ rounded to the nearest pixel centre, falls on that camera's image. A camera that
 voxel *votes outside* when that pixel is background. With ``outside_image="abstain"`` a
 camera that does not see a voxel does not vote; with ``"empty"`` it carves the voxel. A
 voxel is occupied when at least ``min_views`` cameras see it (all C of them under
-``"empty"``) and at most ``max_disagreeing_views`` of those vote outside.
+``"empty"``) and at most ``max_disagreeing_views`` of those vote outside. A view marked
+*absent* in a frame (its silhouette missing, or left out by ``screen_views``) does not
+vote there at all, exactly as if that camera were not in the rig.
 
 Silhouettes are read by an integer gather at the rounded pixel; no ``grid_sample``.
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import torch
 from kornia.geometry.calibration import distort_points
@@ -338,24 +341,27 @@ def _rejected_share(scene: Scene, grid: VoxelGrid, agreed: torch.Tensor, absent:
     F, C = absent.shape
     share = torch.zeros(F, C, dtype=torch.float64, device=scene.device)
     flat_sil = scene.silhouettes.reshape(F, C, -1)
+    step = _voxels_per_chunk(config, C, 1, rig.dtype)
     for f in range(F):
-        ijk = agreed[f].nonzero()
-        if not len(ijk):
-            continue
-        centres = grid.origin_tensor(ijk.device, rig.dtype) + grid.voxel_size * ijk.to(rig.dtype)
-        u, v, z = rig.project(centres)
-        u, v = torch.round(u), torch.round(v)
-        seen = (z > 0) & (u >= 0) & (u <= rig.last_u) & (v >= 0) & (v <= rig.last_v)  # (C, n)
-        zero = torch.zeros_like(u)
-        pixel = torch.where(seen, v, zero).long() * rig.W + torch.where(seen, u, zero).long()
-        inside = torch.gather(flat_sil[f], 1, pixel) & seen
-        share[f] = (seen & ~inside).sum(1) / seen.sum(1).clamp_min(1)
+        ijk_all = agreed[f].nonzero()
+        rejected = torch.zeros(C, dtype=torch.long, device=scene.device)
+        seeing = torch.zeros(C, dtype=torch.long, device=scene.device)
+        for start in range(0, len(ijk_all), step):
+            ijk = ijk_all[start:start + step]
+            centres = grid.origin_tensor(ijk.device, rig.dtype) + grid.voxel_size * ijk.to(rig.dtype)
+            u, v, z = rig.project(centres)
+            u, v = torch.round(u), torch.round(v)
+            seen = (z > 0) & (u >= 0) & (u <= rig.last_u) & (v >= 0) & (v <= rig.last_v)  # (C, n)
+            zero = torch.zeros_like(u)
+            pixel = torch.where(seen, v, zero).long() * rig.W + torch.where(seen, u, zero).long()
+            inside = torch.gather(flat_sil[f], 1, pixel) & seen
+            rejected += (seen & ~inside).sum(1)
+            seeing += seen.sum(1)
+        share[f] = rejected / seeing.clamp_min(1)
     return share.masked_fill(absent, 0.0)
 
 
-def _folder(scene: Scene, name: str):
-    from pathlib import Path
-
+def _folder(scene: Scene, name: str) -> Path:
     return Path(scene.path or scene.name) / name
 
 
@@ -450,7 +456,7 @@ def working_bounds(cameras: Cameras, silhouettes: torch.Tensor, points: torch.Te
             break
     if box is not None and (bool((box[0] <= lo).any()) or bool((box[1] >= hi).any())):
         warnings.warn("working_bounds: the hull reaches the edge of the search box around the cameras; "
-                      "the object may extend beyond it", stacklevel=2)
+                      "the object may extend beyond it", TorchsegWarning, stacklevel=2)
     box_lo, box_hi = ([], []) if box is None else ([box[0]], [box[1]])
     if points is not None:
         p = points.reshape(-1, 3).to(sil.device, torch.float64)
@@ -460,7 +466,7 @@ def working_bounds(cameras: Cameras, silhouettes: torch.Tensor, points: torch.Te
             box_hi.append(p.max(0).values)
     if not box_lo:
         warnings.warn("working_bounds: no camera sees the object and no 3-D point is given; "
-                      "returning the search box around the cameras", stacklevel=2)
+                      "returning the search box around the cameras", TorchsegWarning, stacklevel=2)
         box_lo, box_hi = [lo], [hi]
     out_lo = torch.stack(box_lo).min(0).values - margin
     out_hi = torch.stack(box_hi).max(0).values + margin

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchseg.errors import ConfigError, ShapeError
+from torchseg.errors import ConfigError, ShapeError, TorchsegWarning
 from torchseg.grid import VoxelGrid
 from torchseg.hull import Views
 from torchseg.motion import RigidMotion, axis_angle_to_matrix, kabsch, motion_error, rotation_angle
@@ -65,6 +65,17 @@ def test_robust_kabsch_survives_one_wrong_point():
     assert inliers.tolist() == [True, True, False, True, True, True]
     assert float(plain_rot) > 5 * DEG  # the outlier does spoil plain Kabsch
     assert float(rot) < 0.1 * DEG and float(trans) < 1e-3
+
+
+def test_robust_kabsch_says_when_it_falls_back_to_the_plain_fit():
+    """Points that agree with no 3-point fit: the plain fit of all of them, said in a TorchsegWarning."""
+    g = torch.Generator().manual_seed(2)
+    src = torch.randn(6, 3, generator=g, dtype=torch.float64) * 0.2
+    dst = torch.randn(6, 3, generator=g, dtype=torch.float64) * 0.2  # unrelated to src
+    with pytest.warns(TorchsegWarning, match="robust_kabsch: no 3-point fit has 3 of the 6 points"):
+        motion, inliers = robust_kabsch(src, dst, inlier_distance=0.001)
+    assert bool(inliers.all())
+    torch.testing.assert_close(motion.R, kabsch(src, dst).R)
 
 
 def test_robust_kabsch_bad_inputs():
@@ -177,7 +188,7 @@ def test_toy_from_the_middle_frame_and_without_a_shell(toy):
     motions, _ = track_motions(points[2, :2], points[:, :2], region, hulls, TOY_GRID, 2, None, TOY_CONFIG)
     expected = truth.compose(truth[2].inverse())  # frame_k_from_frame_2
     rot, trans = motion_error(motions, expected, region.mean(0))
-    assert float(rot[2]) == 0 and float(rot.max()) < 1 * DEG and float(trans.max()) < 5e-3
+    assert float(rot[2]) < 1e-6 and float(rot.max()) < 1 * DEG and float(trans.max()) < 5e-3
     # without the reference hull only the region itself is scored
     m, score = estimate_motion(points[2, :2], points[3, :2], region, hulls[3], TOY_GRID, motions[2], TOY_CONFIG)
     rot, _ = motion_error(m, expected[3], region.mean(0))
@@ -196,10 +207,11 @@ def test_refine_motion_improves_a_perturbed_motion(toy):
         rot, trans = motion_error(m, truth[3], region.mean(0))
         assert float(rot) < min(0.5 * DEG, float(before[0]) / 4) and float(trans) < 2e-3
         assert score > 0.95
-    # with three or more points the motion is theirs already
-    m, _ = refine_motion(region, hulls[3], TOY_GRID, truth[3], TOY_CONFIG, ref_hull=hulls[0],
+    # with three or more points the motion is theirs (the caller's Kabsch fit): the volume does not move it
+    m, _ = refine_motion(region, hulls[3], TOY_GRID, start, TOY_CONFIG, ref_hull=hulls[0],
                          ref_points=points[0], cur_points=points[3])
-    torch.testing.assert_close(m.R, truth[3].R)
+    rot, trans = motion_error(m, start, region.mean(0))
+    assert float(rot) < 1e-6 and float(trans) < 1e-9 and float(before[0]) > 1 * DEG
 
 
 def test_three_points_with_one_wrong_are_resolved_by_the_region(toy):

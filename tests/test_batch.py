@@ -43,7 +43,8 @@ def scenes(tmp_path_factory):
     root = tmp_path_factory.mktemp("captures")
     for seed, name in enumerate(SCENES):
         make_scene("arm", "small", seed=seed, frames=4).write(root / name)
-    (root / "broken" / "silhouettes" / "cam02" / "000003.png").unlink()
+    # a calibration that is no JSON: refused by the reader (a missing image only abstains)
+    (root / "broken" / "calibration.json").write_text("{not json")
     return root
 
 
@@ -104,7 +105,7 @@ def test_summary_and_index(ray_runs, scenes):
     assert list(rows) == list(SCENES)
     assert list(next(iter(rows.values()))) == list(batch.SUMMARY_COLUMNS)
     broken = rows["broken"]
-    assert broken["status"] == "failed" and "000003.png" in broken["error"] and "\n" not in broken["error"]
+    assert broken["status"] == "failed" and "calibration.json" in broken["error"] and "\n" not in broken["error"]
     assert broken["segments"] == "" and broken["mean_iou"] == ""
     for name in GOOD:
         row = rows[name]
@@ -121,7 +122,7 @@ def test_summary_and_index(ray_runs, scenes):
     for name in GOOD:
         assert f'<a href="{name}/report.html"><img src="{name}/render.png"' in page
         assert (runs / name / "render.png").is_file() and (runs / name / "report.html").is_file()
-    assert 'href="broken/report.html"' not in page and "000003.png" in page
+    assert 'href="broken/report.html"' not in page and "calibration.json" in page
 
 
 def test_second_batch_recomputes_nothing(ray_runs, scenes):

@@ -149,6 +149,22 @@ def test_serpentine_is_one_component(device):
     assert assert_matches_scipy(cut, 26) == 3
 
 
+@pytest.mark.parametrize("connectivity", [6, 18, 26])
+def test_runs_along_another_axis_match_scipy(device, connectivity):
+    """Tubes across z are cut into runs along x or y, and renumbered in the original C order."""
+    from torchseg.labelling import _run_axis
+
+    gen = torch.Generator().manual_seed(connectivity)
+    base = serpentine(32)  # lines along y
+    base[3:9, 20:25, 5:11] |= torch.rand(6, 5, 6, generator=gen) < 0.5  # pieces numbered before the tube
+    base[28:32, :, 30:32] = False  # cut the tube into several components
+    for permutation, axis in (((0, 1, 2), 1), ((1, 0, 2), 0), ((0, 2, 1), 2)):
+        mask = base.permute(permutation).contiguous().to(device)
+        assert _run_axis(mask) == axis
+        assert assert_matches_scipy(mask, connectivity) > 1
+        assert_matches_scipy(mask.permute(2, 1, 0), connectivity)  # a strided input
+
+
 def test_input_is_not_modified_and_layout_does_not_matter(device):
     gen = torch.Generator().manual_seed(11)
     mask = (torch.rand(10, 12, 14, generator=gen) < 0.4).to(device)

@@ -6,7 +6,12 @@ the offsets whose connectivity includes a step along the run axis. The run graph
 solved by min-label hooking with full pointer jumping (Shiloach-Vishkin style), which needs
 O(log runs) rounds whatever the shape: a long serpentine costs its number of runs, not its length.
 The root of every component is its first run in C order, so labels come out numbered by
-first voxel in C order, exactly as ``scipy.ndimage.label`` numbers them. Everything runs on
+first voxel in C order, exactly as ``scipy.ndimage.label`` numbers them.
+
+The run axis is the one along which the mask has the fewest runs (estimated on a sparse
+sample), when that saves more than the two transposes it costs: a tube laid across z has
+one-voxel runs along z but long ones along its own axis. The components are then renumbered
+by their first voxel in the original C order. Everything runs on
 the input's device from the same code; scipy is never imported.
 """
 
@@ -35,6 +40,12 @@ _DENSE_WORDS = 4
 
 # Bytes held per run-graph edge while a batch of edges is built and hooked (a dozen int64s).
 _BYTES_PER_EDGE = 96
+
+# Another run axis is taken when it saves more runs than one per this many voxels: a run costs
+# about as much as this many voxels of the two transposes (mask in, labels out) it needs.
+_VOXELS_PER_RUN = 256
+# Every this many-th row of the other two axes is sampled to estimate the runs along an axis.
+_SAMPLE_STRIDE = 4
 
 
 @dataclass(frozen=True)
@@ -89,18 +100,46 @@ def connected_components(
     if numel == 0:
         return torch.zeros(mask.shape, dtype=label_dtype, device=mask.device), 0
 
-    row, start, stop = _runs(volume.reshape(X * Y, Z))  # (M,) each; a run covers [start, stop)
+    axis = _run_axis(volume)
+    # The volume with the run axis last, as (A, B, L); the neighbourhoods are symmetric under
+    # the swap of axes, so its components are the mask's.
+    if axis == 2:
+        runs_volume = volume
+    elif axis == 1:
+        runs_volume = volume.transpose(1, 2).contiguous()  # (X, Z, Y)
+    else:
+        runs_volume = volume.reshape(X, Y * Z).t().contiguous().view(Y, Z, X)
+    A, B, L = runs_volume.shape
+    row, start, stop = _runs(runs_volume.reshape(A * B, L))  # (M,) each; a run covers [start, stop)
     if row.numel() == 0:
         return torch.zeros(mask.shape, dtype=label_dtype, device=mask.device), 0
     parent = torch.arange(row.numel(), device=mask.device)
     max_edges = config.chunk_bytes // _BYTES_PER_EDGE
-    for a, b in _edge_batches(row, start, stop, (X, Y, Z), offsets, max_edges):
+    for a, b in _edge_batches(row, start, stop, (A, B, L), offsets, max_edges):
         parent = _hook_and_compress(parent, a, b)
 
     is_root = parent == torch.arange(parent.numel(), device=parent.device)
     n = int(is_root.sum())
-    run_label = torch.cumsum(is_root, 0, dtype=label_dtype)[parent]  # (M,) roots are first runs, in C order
-    return _paint(row, start, stop, run_label, volume.shape).view(mask.shape), n
+    if axis == 2:
+        run_label = torch.cumsum(is_root, 0, dtype=label_dtype)[parent]  # (M,) roots are first runs, in C order
+        return _paint(row, start, stop, run_label, volume.shape).view(mask.shape), n
+    # A run's first voxel is also its first in the original C order (the run axis is one of its axes).
+    if axis == 1:
+        x = torch.div(row, Z, rounding_mode="floor")
+        first = x * (Y * Z) + start * Z + (row - x * Z)  # (M,)
+    else:
+        first = start * (Y * Z) + row
+    component_first = torch.full_like(first, numel).scatter_reduce_(0, parent, first, reduce="amin")
+    roots = is_root.nonzero().squeeze(1)  # (n,)
+    order = torch.argsort(component_first[roots])
+    root_label = torch.zeros(row.numel(), dtype=label_dtype, device=mask.device)
+    root_label[roots[order]] = torch.arange(1, n + 1, dtype=label_dtype, device=mask.device)
+    labels = _paint(row, start, stop, root_label[parent], (A, B, L))
+    if axis == 1:
+        labels = labels.transpose(1, 2).contiguous()
+    else:
+        labels = labels.view(Y * Z, X).t().contiguous()
+    return labels.view(mask.shape), n
 
 
 def components_touching(labels: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
@@ -183,6 +222,28 @@ def _paint(
     volume = torch.zeros(X * Y, Z, dtype=value.dtype, device=row.device)
     volume[used] = block
     return volume.view(X, Y, Z)
+
+
+def _run_axis(volume: torch.Tensor) -> int:
+    """The axis (0, 1 or 2) to cut the (X, Y, Z) bool volume into runs along.
+
+    z unless another axis has fewer runs by more than one per ``_VOXELS_PER_RUN`` voxels; the run
+    counts are estimated on every ``_SAMPLE_STRIDE``-th line along each axis.
+    """
+    if volume.shape[0] == 1 or volume.numel() < _VOXELS_PER_RUN * 64:
+        return 2  # planar or small: nothing to win against the fixed cost of swapping
+    v = volume.view(torch.int8)
+    s = _SAMPLE_STRIDE
+    estimates = []
+    for axis in range(3):
+        lines = v.movedim(axis, 2)[::s, ::s]  # (A', B', L): a sample of the lines along `axis`
+        starts = lines[..., 0].sum() + (lines[..., 1:] > lines[..., :-1]).sum()
+        estimates.append(starts * (volume.numel() / (lines.numel() or 1)))
+    counts = torch.stack(estimates).tolist()
+    best = min(range(3), key=counts.__getitem__)
+    if counts[2] - counts[best] > volume.numel() / _VOXELS_PER_RUN:
+        return best
+    return 2
 
 
 def _runs(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -20,6 +20,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .errors import ConfigError, ShapeError, check_shape
@@ -40,6 +41,9 @@ _DENSE_WORDS = 4
 
 # Bytes held per run-graph edge while a batch of edges is built and hooked (a dozen int64s).
 _BYTES_PER_EDGE = 96
+
+# Volume-sized buffers at least this large come from numpy's allocator on the CPU (see _zeros).
+_LARGE_BYTES = 1 << 22
 
 # Another run axis is taken when it saves more runs than one per this many voxels: a run costs
 # about as much as this many voxels of the two transposes (mask in, labels out) it needs.
@@ -106,9 +110,9 @@ def connected_components(
     if axis == 2:
         runs_volume = volume
     elif axis == 1:
-        runs_volume = volume.transpose(1, 2).contiguous()  # (X, Z, Y)
+        runs_volume = _contiguous(volume.transpose(1, 2))  # (X, Z, Y)
     else:
-        runs_volume = volume.reshape(X, Y * Z).t().contiguous().view(Y, Z, X)
+        runs_volume = _contiguous(volume.reshape(X, Y * Z).t()).view(Y, Z, X)
     A, B, L = runs_volume.shape
     row, start, stop = _runs(runs_volume.reshape(A * B, L))  # (M,) each; a run covers [start, stop)
     if row.numel() == 0:
@@ -136,9 +140,9 @@ def connected_components(
     root_label[roots[order]] = torch.arange(1, n + 1, dtype=label_dtype, device=mask.device)
     labels = _paint(row, start, stop, root_label[parent], (A, B, L))
     if axis == 1:
-        labels = labels.transpose(1, 2).contiguous()
+        labels = _contiguous(labels.transpose(1, 2))
     else:
-        labels = labels.view(Y * Z, X).t().contiguous()
+        labels = _contiguous(labels.view(Y * Z, X).t())
     return labels.view(mask.shape), n
 
 
@@ -198,6 +202,25 @@ def component_sizes(labels: torch.Tensor, n: int) -> torch.Tensor:
     return torch.bincount(flat, minlength=n + 1)
 
 
+def _zeros(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``torch.zeros``, but a large CPU buffer comes from numpy's allocator.
+
+    numpy's zeros are calloc'ed (pages nobody writes stay the shared zero page: a label volume
+    of a hull is mostly untouched rows) and advised into transparent huge pages, which fault
+    in several times faster than torch's 4 KiB pages: 12 ms against 70 ms for a 256^3 int32
+    volume on the development machine, more than the whole labelling of a body-like volume.
+    """
+    size = torch.empty((), dtype=dtype).element_size() * int(np.prod(shape))
+    if device.type != "cpu" or size < _LARGE_BYTES:
+        return torch.zeros(shape, dtype=dtype, device=device)
+    return torch.from_numpy(np.zeros(shape, dtype=torch.empty((), dtype=dtype).numpy().dtype))
+
+
+def _contiguous(tensor: torch.Tensor) -> torch.Tensor:
+    """``tensor.contiguous()`` into a buffer from ``_zeros`` (huge pages on the CPU)."""
+    return _zeros(tuple(tensor.shape), tensor.dtype, tensor.device).copy_(tensor)
+
+
 def _paint(
     row: torch.Tensor, start: torch.Tensor, stop: torch.Tensor, value: torch.Tensor, shape: tuple[int, int, int]
 ) -> torch.Tensor:
@@ -212,14 +235,14 @@ def _paint(
     painted = used.numel() if compact else X * Y
     # +value at each run's first voxel, -value just past its last, then one prefix sum over the
     # block (a run that ends a row cancels at the start of the next one).
-    flat = torch.zeros(painted * Z + 1, dtype=value.dtype, device=row.device)
+    flat = _zeros((painted * Z + 1,), value.dtype, row.device)
     flat.index_add_(0, slot * Z + start, value)
     flat.index_add_(0, slot * Z + stop, -value)
     flat.cumsum_(0)
     block = flat[:-1].view(painted, Z)
     if not compact:
         return block.view(X, Y, Z)
-    volume = torch.zeros(X * Y, Z, dtype=value.dtype, device=row.device)
+    volume = _zeros((X * Y, Z), value.dtype, row.device)
     volume[used] = block
     return volume.view(X, Y, Z)
 
@@ -253,8 +276,7 @@ def _runs(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]
     # Row-wise differences with a zero on both sides: +1 where a run starts, -1 one past its end,
     # alternating in C order. The buffer is padded to whole 8-byte words, for the scan below.
     width = R * (Z + 1)
-    buffer = torch.empty(-(-width // 8) * 8, dtype=torch.int8, device=rows.device)
-    buffer[width:] = 0
+    buffer = _zeros((-(-width // 8) * 8,), torch.int8, rows.device)
     edges = buffer[:width].view(R, Z + 1)
     edges[:, 0] = v[:, 0]
     torch.sub(v[:, 1:], v[:, :-1], out=edges[:, 1:Z])

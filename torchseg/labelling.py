@@ -49,7 +49,7 @@ _LARGE_BYTES = 1 << 22
 # about as much as this many voxels of the two transposes (mask in, labels out) it needs.
 _VOXELS_PER_RUN = 256
 # Every this many-th row of the other two axes is sampled to estimate the runs along an axis.
-_SAMPLE_STRIDE = 4
+_SAMPLE_STRIDE = 8
 
 
 @dataclass(frozen=True)
@@ -304,7 +304,8 @@ def _edge_batches(
 ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
     """Edges (a, b) between touching runs, a < b in C order, in batches of about ``max_edges``.
 
-    Runs are also taken ``max_edges`` at a time, so that no temporary outgrows the batch budget.
+    Runs are also taken ``max_edges`` at a time, so that no temporary outgrows the batch budget;
+    the offsets of a small volume are searched together, since there the cost is per operation.
     """
     X, Y, Z = shape
     R, M = X * Y, row.numel()
@@ -318,36 +319,47 @@ def _edge_batches(
     row_count = torch.bincount(row, minlength=R)  # (R,)
     row_first = torch.cumsum(row_count, 0) - row_count
     rank = torch.arange(M, device=device) - row_first[row]  # (M,) place of each run in its row
-    row_ids = torch.arange(R, device=device)
-    row_x = torch.div(row_ids, Y, rounding_mode="floor")
-    row_y = row_ids - row_x * Y
+    run_x = torch.div(row, Y, rounding_mode="floor")
+    run_y = row - run_x * Y
+    # Groups of (runs that may touch something in the row dx, dy on, dx * Y + dy, widen).
+    groups: list[list[tuple[torch.Tensor, int, int]]] = [[]]
+    grouped = 0
+    for dx, dy, widen in offsets:
+        live = (run_x + dx < X) & (run_y + dy >= 0) & (run_y + dy < Y)
+        live &= row_count[torch.where(live, row + (dx * Y + dy), 0)] > 0
+        sources = live.nonzero().squeeze(1)
+        for chunk in range(0, sources.numel(), max_edges):
+            source = sources[chunk:chunk + max_edges]
+            if grouped + source.numel() > max_edges:
+                groups.append([])
+                grouped = 0
+            groups[-1].append((source, dx * Y + dy, widen))
+            grouped += source.numel()
     pending: list[tuple[torch.Tensor, torch.Tensor]] = []
     pending_edges = 0
-    for dx, dy, widen in offsets:
-        # Per row (R,): where its target row's runs begin and end, and how far its keys shift.
-        target = row_ids + (dx * Y + dy)
-        live = (row_x + dx < X) & (row_y + dy >= 0) & (row_y + dy < Y)
-        target = torch.where(live, target, 0)
-        live &= row_count[target] > 0
-        target_first, target_end = row_first[target], row_first[target] + row_count[target]
-        shift = (target - row_ids) * stride
-        sources = live[row].nonzero().squeeze(1)  # the runs that may touch something
-        for chunk in range(0, sources.numel(), max_edges):
-            source = sources[chunk:chunk + max_edges]  # (M',)
-            source_row = row[source]
-            begin, end, move = target_first[source_row], target_end[source_row], shift[source_row]
-            # The touching runs of the target row are the slice [first, last) of the sorted runs.
-            # Neighbouring rows mostly repeat each other's runs, so guess the run of equal rank.
-            guess = torch.minimum(begin + rank[source], end)
-            first = _search(key_end, key_start[source + 1] + move - widen, guess, right=False)
-            guess = torch.minimum(first + 1, end)
-            last = _search(key_start, key_end[source + 1] + move + widen, guess, right=True)
-            for a, b in _expand(source, first, (last - first).clamp_min(0), max_edges):
-                pending.append((a, b))
-                pending_edges += a.numel()
-                if pending_edges >= max_edges:
-                    yield torch.cat([p[0] for p in pending]), torch.cat([p[1] for p in pending])
-                    pending, pending_edges = [], 0
+    for group in groups:
+        if not group:
+            continue
+        source = torch.cat([g[0] for g in group])  # (M',)
+        sizes = torch.tensor([g[0].numel() for g in group], device=device)
+        shift = torch.repeat_interleave(torch.tensor([g[1] for g in group], device=device), sizes)
+        widen = torch.repeat_interleave(torch.tensor([g[2] for g in group], device=device), sizes)
+        target = row[source] + shift
+        begin = row_first[target]
+        end = begin + row_count[target]
+        move = shift * stride
+        # The touching runs of the target row are the slice [first, last) of the sorted runs.
+        # Neighbouring rows mostly repeat each other's runs, so guess the run of equal rank.
+        guess = torch.minimum(begin + rank[source], end)
+        first = _search(key_end, key_start[source + 1] + move - widen, guess, right=False)
+        guess = torch.minimum(first + 1, end)
+        last = _search(key_start, key_end[source + 1] + move + widen, guess, right=True)
+        for a, b in _expand(source, first, (last - first).clamp_min(0), max_edges):
+            pending.append((a, b))
+            pending_edges += a.numel()
+            if pending_edges >= max_edges:
+                yield torch.cat([p[0] for p in pending]), torch.cat([p[1] for p in pending])
+                pending, pending_edges = [], 0
     if pending:
         yield torch.cat([p[0] for p in pending]), torch.cat([p[1] for p in pending])
 

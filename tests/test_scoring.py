@@ -91,7 +91,9 @@ def test_chunking_does_not_change_scores():
     occ, origin, points, R, t = _scene(seed=3)
     ref = score_rigid_motions(points, R, t, occ, origin, VS)
     for kwargs in ({"block_evaluations": 1}, {"block_evaluations": 777}, {"chunk_bytes": 1}):
-        torch.testing.assert_close(score_rigid_motions(points, R, t, occ, origin, VS, **kwargs), ref, rtol=0, atol=0)
+        # the same voxels are read; only the weighted sum's order may follow the block's shape
+        torch.testing.assert_close(score_rigid_motions(points, R, t, occ, origin, VS, **kwargs), ref, rtol=0,
+                                   atol=1e-14)
     tri = score_rigid_motions(points, R, t, occ, origin, VS, mode="trilinear")
     small = score_rigid_motions(points, R, t, occ, origin, VS, mode="trilinear", chunk_bytes=1)
     torch.testing.assert_close(small, tri, rtol=0, atol=1e-14)

@@ -145,8 +145,12 @@ class OccupancyTarget:
         # one empty voxel on every side: clamping an index onto it stands for "outside"
         self.padded = F.pad(occupancy.to(dtype), (1, 1, 1, 1, 1, 1))  # (X+2, Y+2, Z+2)
         self.table = self.padded.reshape(-1)
+        # A bool target is gathered as bytes by ``nearest``: a quarter of the cache lines of
+        # float32 for the random reads that bound it.
+        self.lookup = self.table if occupancy.dtype != torch.bool else self.table.to(torch.uint8)
         X, Y, Z = self.shape
         self.strides = ((Y + 2) * (Z + 2), Z + 2, 1)
+        self.index_dtype = torch.int32 if self.table.numel() < 2**31 else torch.int64
         # flat indices are formed in floating point; exact while below 2^mantissa
         if self.table.numel() >= 2 / torch.finfo(dtype).eps:
             raise ShapeError(f"occupancy: grid of {self.table.numel()} padded voxels is too large for {dtype}")
@@ -275,15 +279,14 @@ class ScoredRegion:
         elem = torch.finfo(tg.dtype).bits // 8
         per_candidate = V * (4 * elem + 8)  # (3, V) coordinates, (V,) index, gathered (V,)
         c = max(1, min(block_evaluations // max(V, 1), chunk_bytes // per_candidate))
-        hi = torch.tensor([X + 1, Y + 1, Z + 1], device=tg.device, dtype=tg.dtype).view(3, 1)
-        lo = torch.zeros_like(hi)
         strides = torch.tensor([tg.strides], device=tg.device, dtype=tg.dtype)  # (1, 3)
         out = []
         for a in A.split(c):
             q = torch.matmul(a, self.homogeneous)  # (c, 3, V) padded index + 1/2
-            q.clamp_(lo, hi).floor_()
-            flat = torch.matmul(strides, q).squeeze(-2).long()  # (c, V)
-            out.append(self._reduce(tg.table[flat]))
+            _clamp_to_padded(q, tg.shape)
+            flat = torch.matmul(strides, q.floor_()).view(-1).to(tg.index_dtype)  # (c V,)
+            sampled = tg.lookup.index_select(0, flat).view(-1, V)
+            out.append(self._reduce(sampled.to(tg.dtype)))
         return torch.cat(out)
 
     def _reduce(self, sampled: torch.Tensor) -> torch.Tensor:
@@ -306,6 +309,18 @@ class ScoredRegion:
             s = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
             out.append(self._reduce(s.reshape(-1, self.count)))
         return torch.cat(out)
+
+
+def _clamp_to_padded(q: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
+    """Clamp padded voxel coordinates q (..., 3, V) into [0, size + 1] per axis, in place.
+
+    Scalar bounds per axis: a clamp with broadcast tensor bounds is several times slower on the CPU.
+    """
+    if shape[0] == shape[1] == shape[2]:
+        return q.clamp_(0, shape[0] + 1)
+    for axis, size in enumerate(shape):
+        q.select(-2, axis).clamp_(0, size + 1)
+    return q
 
 
 def _score_regions(points, R, t, occupancy, origin, voxel_size, mode, weights, values, mask, chunk_bytes,
@@ -350,7 +365,6 @@ def _score_regions(points, R, t, occupancy, origin, voxel_size, mode, weights, v
         volume = tg.padded[None, None]  # (1, 1, X+2, Y+2, Z+2): X, Y, Z are D, H, W
         budget = max(1, chunk_bytes // _TRILINEAR_BYTES)
     else:
-        hi = (size - 1).view(3, 1)
         elem = torch.finfo(dtype).bits // 8
         budget = max(1, min(block_evaluations, chunk_bytes // (4 * elem + 8)))
     # blocks of whole regions (one batched matmul of (K 3, 4) @ (4, V) each), or of one
@@ -371,9 +385,9 @@ def _score_regions(points, R, t, occupancy, origin, voxel_size, mode, weights, v
                 sampled = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
                 sampled = sampled.view(r, c, V)
             else:
-                q = torch.minimum(q.clamp_min(0), hi).floor()
+                q = _clamp_to_padded(q, tg.shape).floor_()
                 flat = q[:, :, 0] * tg.strides[0] + q[:, :, 1] * tg.strides[1] + q[:, :, 2]  # (r, c, V)
-                sampled = tg.table[flat.long()]
+                sampled = tg.lookup.index_select(0, flat.view(-1).to(tg.index_dtype)).view(r, c, V).to(dtype)
             if vb is not None:
                 sampled = (sampled - vb).square()
             parts.append(torch.bmm(sampled, wb).squeeze(-1))  # (r, c)

@@ -53,6 +53,8 @@ class Config:
 
     device: str = "cpu"
     """torch device the tensors live on: "cpu" or "cuda" (labelling always runs where its input is)"""
+    threads: int = 0
+    """torch CPU threads of a command-line run; 0: the cores not busy (1-minute load average) when it starts"""
     hull: HullConfig = field(default_factory=HullConfig)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
@@ -65,6 +67,12 @@ class Config:
     def __post_init__(self):
         if self.device.split(":")[0] not in DEVICES:
             raise ConfigError(f"device: expected one of {list(DEVICES)}, got {self.device!r}")
+        if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 0:
+            raise ConfigError(f"threads: expected an integer >= 0 (0: from the free cores), got {self.threads!r}")
+
+
+# the settings outside any section, in the order config.toml lists them
+_TOP_LEVEL = ("device", "threads")
 
 
 def sections() -> dict[str, type]:
@@ -84,7 +92,7 @@ def from_dict(data: dict, base: Config | None = None, source: str = "config") ->
                 raise ConfigError(f"{source}: [{key}] must be a table, got {value!r}")
             top[key] = _section(known[key], getattr(base, key), value, f"{source}: {key}")
         elif key in {f.name for f in dataclasses.fields(Config)}:
-            top[key] = value
+            top[key] = _coerce(value, typing.get_type_hints(Config)[key], f"{source}: {key}")
         else:
             valid = sorted([*known, *(f.name for f in dataclasses.fields(Config) if f.name not in known)])
             raise ConfigError(f"{source}: unknown section {key!r}, valid: {valid}")
@@ -110,7 +118,7 @@ def load(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] 
 
 def to_toml(config: Config) -> str:
     """The config as TOML text (what a run folder records as config.toml)."""
-    lines = [f"device = {_toml_value(config.device)}"]
+    lines = [f"{name} = {_toml_value(getattr(config, name))}" for name in _TOP_LEVEL]
     for name in sections():
         lines.append(f"\n[{name}]")
         for f in dataclasses.fields(getattr(config, name)):
@@ -151,7 +159,7 @@ def _coerce(value, hint, where: str):
 
 
 def _parse_override(item: str) -> dict:
-    if "=" not in item or "." not in item.split("=", 1)[0] and item.split("=", 1)[0] != "device":
+    if "=" not in item or "." not in item.split("=", 1)[0] and item.split("=", 1)[0] not in _TOP_LEVEL:
         raise ConfigError(f"--set {item}: expected section.key=value, e.g. hull.voxel_size=0.02")
     key, raw = item.split("=", 1)
     try:

@@ -36,6 +36,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--device", choices=("cpu", "cuda"), help="torch device (default: the config's, cpu)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one setting, e.g. --set hull.voxel_size=0.02 (repeatable)")
+    p.add_argument("--frames", metavar="START:STOP[:STEP]",
+                   help="segment only these frames of the scene, e.g. 0:300:2 (outputs keep the scene's frame numbers)")
+    p.add_argument("--reference", type=int, metavar="N",
+                   help="the reference frame, a frame number of the scene (with --frames one of those kept); "
+                        "default: the scene's, or the kept frame nearest to it")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p.parse_args(argv)
@@ -75,9 +80,19 @@ def _main(args) -> int:
             config = dataclasses.replace(config, hull=dataclasses.replace(config.hull, voxel_size=syn.voxel_size))
     else:
         scene, truth = load_scene(args.scene)
+    if args.frames is not None or args.reference is not None:
+        scene = select_frames(scene, args.frames, args.reference)
+        if truth is not None:
+            truth = None
+            print("torchseg: no ground-truth scores for a frame range or another reference frame "
+                  "(the ground truth is relative to the scene's own)", file=sys.stderr)
+    from .threads import torch_threads
+
     bars = _Bars(disabled=args.quiet)
-    done = segment_scene(scene, truth, config, args.out or Path("runs") / scene.name, overwrite=args.overwrite,
-                         progress=bars.update, output_progress=bars.output)
+    # the whole process is this run's: its threads are chosen once, from the cores free now
+    with torch_threads(config.threads):
+        done = segment_scene(scene, truth, config, args.out or Path("runs") / scene.name, overwrite=args.overwrite,
+                             progress=bars.update, output_progress=bars.output)
     bars.close()
     _print_summary(summary(done.result), done.result, done.accuracy, done.out, done.seconds)
     return 0
@@ -93,6 +108,18 @@ class SceneRun:
     out: Path
     seconds: float
     """wall seconds of the pipeline, the scoring and the writing of the run folder"""
+
+
+def select_frames(scene: Scene, frames: str | None, reference: int | None) -> Scene:
+    """The scene sliced to ``--frames START:STOP[:STEP]`` with ``--reference N`` (ConfigError naming the flag)."""
+    from .errors import ConfigError
+    from .scene import frame_range, slice_frames
+
+    kept = range(scene.frames) if frames is None else frame_range(frames, scene.frames)
+    if reference is not None and reference not in kept:
+        where = f"the scene's 0..{scene.frames - 1}" if frames is None else f"the frames of --frames {frames}"
+        raise ConfigError(f"--reference {reference}: not one of {where}")
+    return slice_frames(scene, kept, reference)
 
 
 def load_scene(scene_dir: str | Path) -> tuple[Scene, GroundTruth | None]:

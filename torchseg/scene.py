@@ -62,6 +62,8 @@ class Scene:
     points3d: torch.Tensor | None = None
     bounds: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     path: Path | None = None
+    frame_numbers: tuple[int, ...] | None = None
+    """(F,) the capture's number of every frame when the scene is a part of it (``slice_frames``); None: 0..F-1"""
 
     def __post_init__(self):
         F, C, N = self.frames, len(self.cameras), len(self.point_ids)
@@ -766,3 +768,84 @@ def _write_points3d(scene: Scene, file: Path) -> None:
         writer.writerow(POINTS3D_COLUMNS)
         rows = zip(f.tolist(), n.tolist(), xyz[f, n].tolist(), strict=True)
         writer.writerows((fi, ids[ni], *p) for fi, ni, p in rows)
+
+
+# frame ranges ------------------------------------------------------------------------
+
+def slice_frames(scene: Scene, frames: Sequence[int] | range, reference: int | None = None) -> Scene:
+    """The scene restricted to some of its frames, e.g. ``range(0, 300, 2)``.
+
+    Args:
+        scene: the scene, F frames.
+        frames: (F',) increasing frame indices of ``scene``, each in 0..F-1.
+        reference: the frame index of ``scene`` to segment against; it must be one of
+            ``frames``. None: the scene's reference frame when it is one of them, else the
+            one of them nearest to it (the earlier of two).
+
+    Returns:
+        A scene of F' frames whose ``frame_numbers`` give each one's number in the capture
+        (composed when ``scene`` is itself a slice), so that a run folder keeps the capture's
+        frame numbers. Tensors are views of ``scene``'s where the frames are evenly spaced.
+    """
+    from .errors import ConfigError
+
+    frames = list(frames)
+    if not frames:
+        raise ConfigError(f"frames: expected at least one frame of 0..{scene.frames - 1}, got none")
+    if any(isinstance(f, bool) or not isinstance(f, int) for f in frames):
+        raise ConfigError(f"frames: expected integer frame indices, got {frames[:5]}")
+    if frames[0] < 0 or frames[-1] >= scene.frames:
+        bad = next(f for f in frames if not 0 <= f < scene.frames)
+        raise ConfigError(f"frames: frame {bad} is not in the scene's 0..{scene.frames - 1}")
+    if any(b <= a for a, b in zip(frames, frames[1:])):
+        raise ConfigError(f"frames: expected increasing frame indices, got {frames[:5]}...")
+    if reference is None:
+        reference = min(frames, key=lambda f: (abs(f - scene.reference_frame), f))
+    elif reference not in frames:
+        raise ConfigError(f"reference: frame {reference} is not one of the frames kept "
+                          f"({_describe_frames(frames)})")
+    steps = {b - a for a, b in zip(frames, frames[1:])}
+    if len(steps) <= 1:
+        index = slice(frames[0], frames[-1] + 1, steps.pop() if steps else 1)
+    else:
+        index = torch.tensor(frames, device=scene.device)
+    numbers = tuple(scene.frame_numbers[f] for f in frames) if scene.frame_numbers else tuple(frames)
+    return replace(
+        scene,
+        frames=len(frames),
+        reference_frame=frames.index(reference),
+        silhouettes=scene.silhouettes[index],
+        uv=scene.uv[index],
+        visible=scene.visible[index],
+        points3d=None if scene.points3d is None else scene.points3d[index],
+        frame_numbers=numbers,
+    )
+
+
+def frame_range(text: str, frames: int) -> range:
+    """``START:STOP[:STEP]`` (Python slice syntax, parts may be left out) as frame indices of a scene of ``frames``.
+
+    Raises ConfigError naming ``--frames`` for a malformed, empty or out-of-range one.
+    """
+    from .errors import ConfigError
+
+    parts = text.split(":")
+    try:
+        if not 2 <= len(parts) <= 3:
+            raise ValueError
+        start, stop, step = ([int(p) if p.strip() else None for p in parts] + [None])[:3]
+    except ValueError:
+        raise ConfigError(f"--frames {text}: expected START:STOP or START:STOP:STEP, e.g. 0:300:2") from None
+    if any(v is not None and v < 0 for v in (start, stop)) or (step is not None and step < 1):
+        raise ConfigError(f"--frames {text}: expected START, STOP >= 0 and STEP >= 1")
+    if stop is not None and stop > frames:
+        raise ConfigError(f"--frames {text}: the scene has {frames} frames (0..{frames - 1}); STOP is past its end")
+    kept = range(frames)[slice(start, stop, step)]
+    if not kept:
+        raise ConfigError(f"--frames {text}: no frame of the scene's 0..{frames - 1} is in that range")
+    return kept
+
+
+def _describe_frames(frames: Sequence[int]) -> str:
+    return ", ".join(map(str, frames)) if len(frames) <= 6 else f"{frames[0]}, {frames[1]}, ..., {frames[-1]}"
+

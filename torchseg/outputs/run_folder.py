@@ -58,14 +58,21 @@ def segments_json(result) -> dict:
     seg, scene = result.segmentation, result.scene
     counts = seg.voxel_counts()
     names = result.kinematics.names
+    number = _frame_numbers(scene)
     segments = []
     for s, sid in enumerate(seg.segment_ids):
-        motion = [{"frame": f, "R": seg.motions.R[s, f].tolist(), "t": seg.motions.t[s, f].tolist(),
+        motion = [{"frame": number[f], "R": seg.motions.R[s, f].tolist(), "t": seg.motions.t[s, f].tolist(),
                    "score": round(float(seg.scores[s, f]), 4)} for f in range(scene.frames)]
         segments.append({"id": sid, "name": names[s], "points": [scene.point_ids[i] for i in seg.segment_points[s]],
-                         "voxels": counts[s], "skipped_frames": list(seg.skipped[s]), "motion": motion})
-    return {"reference_frame": scene.reference_frame, "frames": list(range(scene.frames)), "segments": segments,
+                         "voxels": counts[s], "skipped_frames": [number[f] for f in seg.skipped[s]],
+                         "motion": motion})
+    return {"reference_frame": number[scene.reference_frame], "frames": number, "segments": segments,
             "unassigned_voxels": seg.unassigned_voxels, "ambiguous_voxels": seg.ambiguous_voxels}
+
+
+def _frame_numbers(scene) -> list[int]:
+    """The capture's number of every frame of the scene: a run of a frame range keeps them."""
+    return list(scene.frame_numbers) if scene.frame_numbers else list(range(scene.frames))
 
 
 def _write_all(result, root: Path, accuracy, progress) -> None:
@@ -84,8 +91,9 @@ def _write_all(result, root: Path, accuracy, progress) -> None:
     with open(root / "history.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(HISTORY_COLUMNS)
+        number = _frame_numbers(result.scene)
         for row in result.history:
-            w.writerow([row["frame"], row["ambiguous_voxels"], row["unassigned_voxels"], row["segments"],
+            w.writerow([number[row["frame"]], row["ambiguous_voxels"], row["unassigned_voxels"], row["segments"],
                         f"{row['seconds']:.4f}"])
     joints = result.kinematics.to_json()
     (root / "joints.json").write_text(json.dumps(joints, indent=1))

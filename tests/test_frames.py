@@ -101,8 +101,8 @@ def test_a_run_of_a_frame_range_keeps_the_scene_frame_numbers(scene_dir, tmp_pat
 
 def test_threads_from_the_free_cores(monkeypatch):
     monkeypatch.setattr(threads, "usable_cores", lambda: 8)
-    for load, expected in [(0.0, 8), (2.4, 6), (2.6, 5), (7.6, 1), (30.0, 1)]:
-        monkeypatch.setattr(threads.os, "getloadavg", lambda load=load: (load, 0.0, 0.0))
+    for busy, expected in [(0.0, 8), (2.4, 6), (2.6, 5), (7.6, 1), (30.0, 1)]:
+        monkeypatch.setattr(threads.os, "getloadavg", lambda busy=busy: (busy, 0.0, 0.0))
         assert threads.free_cores() == expected
     assert threads.choose_threads(3) == 3 and threads.choose_threads(0) == 1
     before = torch.get_num_threads()

@@ -102,7 +102,7 @@ def test_a_run_of_a_frame_range_keeps_the_scene_frame_numbers(scene_dir, tmp_pat
 def test_threads_from_the_free_cores(monkeypatch):
     monkeypatch.setattr(threads, "usable_cores", lambda: 8)
     for busy, expected in [(0.0, 8), (2.4, 6), (2.6, 5), (7.6, 1), (30.0, 1)]:
-        monkeypatch.setattr(threads.os, "getloadavg", lambda busy=busy: (busy, 0.0, 0.0))
+        monkeypatch.setattr(threads, "busy_cores", lambda busy=busy: busy)
         assert threads.free_cores() == expected
     assert threads.choose_threads(3) == 3 and threads.choose_threads(0) == 1
     before = torch.get_num_threads()
@@ -111,6 +111,18 @@ def test_threads_from_the_free_cores(monkeypatch):
     assert torch.get_num_threads() == before
     with pytest.raises(ConfigError, match="threads"):
         threads.choose_threads(-1)
+
+
+def test_busy_cores_count_the_load_or_what_runs_now(monkeypatch, tmp_path):
+    monkeypatch.setattr(threads.os, "getloadavg", lambda: (0.5, 0.0, 0.0))
+    assert threads.busy_cores() >= 0.5  # this machine's /proc/loadavg, if any, may count more
+    fake = tmp_path / "loadavg"
+    fake.write_text("0.50 0.40 0.30 4/321 12345\n")  # 4 runnable now, this process one of them
+    real_path = threads.Path
+    monkeypatch.setattr(threads, "Path", lambda p: fake if p == "/proc/loadavg" else real_path(p))
+    assert threads.busy_cores() == 3.0
+    monkeypatch.setattr(threads.os, "getloadavg", lambda: (5.5, 0.0, 0.0))
+    assert threads.busy_cores() == 5.5
 
 
 def test_threads_setting():

@@ -4,7 +4,8 @@ torch starts as many intra-op threads as the machine has cores. When other proce
 some of them, every parallel kernel waits at its barrier for the thread that was not
 scheduled: on the 2-core development machine with two other runs beside it,
 ``connected_components`` on 2 threads took 3-15x scipy's time, on 1 thread 0.7-1.1x.
-So a run takes the cores nobody else is using, at least one.
+So a run takes the cores nobody else is using, at least one; with ``threads`` set it
+takes that many. The choice is made once, when a run starts.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import contextlib
 import math
 import os
 from collections.abc import Iterator
+from pathlib import Path
 
 import torch
 
@@ -27,20 +29,28 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def free_cores() -> int:
-    """Usable cores minus the 1-minute load average, at least 1 (all usable ones without a load average).
+def busy_cores() -> float:
+    """How many cores other processes keep busy: the 1-minute load average, or the processes
+    runnable right now (Linux's /proc/loadavg, this one left out) when more.
 
-    The load average counts runnable processes over the last minute, so a run started
-    within seconds of another on an idle machine does not see it yet: give such runs
-    ``threads`` explicitly.
+    The load average lags by about a minute, so a run started beside another that has
+    just started would not see it; the count of the moment does. 0 where neither is known.
     """
-    cores = usable_cores()
     try:
         load = os.getloadavg()[0]
     except (AttributeError, OSError):  # Windows
-        return cores
-    # a core counts as free when less than half of it is busy
-    return max(1, min(cores, math.floor(cores - load + 0.5)))
+        load = 0.0
+    try:
+        running = int(Path("/proc/loadavg").read_text().split()[3].split("/")[0]) - 1
+    except (OSError, IndexError, ValueError):
+        running = 0
+    return max(load, float(running))
+
+
+def free_cores() -> int:
+    """Usable cores minus the busy ones, at least 1 (a core counts as free when less than half busy)."""
+    cores = usable_cores()
+    return max(1, min(cores, math.floor(cores - busy_cores() + 0.5)))
 
 
 def choose_threads(threads: int) -> int:

@@ -92,6 +92,7 @@ def test_chunking_does_not_change_scores():
     ref = score_rigid_motions(points, R, t, occ, origin, VS)
     # a mean over other chunks sums in another order: equal up to float64 rounding, not bit for bit
     for kwargs in ({"block_evaluations": 1}, {"block_evaluations": 777}, {"chunk_bytes": 1}):
+        # the same voxels are read; only the weighted sum's order may follow the block's shape
         torch.testing.assert_close(score_rigid_motions(points, R, t, occ, origin, VS, **kwargs), ref, rtol=0,
                                    atol=1e-13)
     tri = score_rigid_motions(points, R, t, occ, origin, VS, mode="trilinear")

@@ -59,6 +59,8 @@ class Config:
 
     device: str = "cpu"
     """torch device the tensors live on: "cpu" or "cuda" (labelling always runs where its input is)"""
+    threads: int = 0
+    """torch CPU threads of a command-line run; 0: the cores not busy (1-minute load average) when it starts"""
     hull: HullConfig = field(default_factory=HullConfig)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
@@ -71,6 +73,12 @@ class Config:
     def __post_init__(self):
         if not isinstance(self.device, str) or self.device.split(":")[0] not in DEVICES:
             raise ConfigError(f"device: expected one of {list(DEVICES)}, got {plain(self.device)}")
+        if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 0:
+            raise ConfigError(f"threads: expected an integer >= 0 (0: from the free cores), got {self.threads!r}")
+
+
+# the settings outside any section, in the order config.toml lists them
+_TOP_LEVEL = ("device", "threads")
 
 
 def sections() -> dict[str, type]:
@@ -116,7 +124,7 @@ def load(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] 
 
 def to_toml(config: Config) -> str:
     """The config as TOML text (what a run folder records as config.toml)."""
-    lines = [f"device = {_toml_value(config.device)}"]
+    lines = [f"{name} = {_toml_value(getattr(config, name))}" for name in _TOP_LEVEL]
     for name in sections():
         lines.append(f"\n[{name}]")
         for f in dataclasses.fields(getattr(config, name)):
@@ -157,7 +165,7 @@ def _coerce(value, hint, where: str):
 
 
 def _parse_override(item: str) -> dict:
-    if "=" not in item or "." not in item.split("=", 1)[0] and item.split("=", 1)[0] != "device":
+    if "=" not in item or "." not in item.split("=", 1)[0] and item.split("=", 1)[0] not in _TOP_LEVEL:
         raise ConfigError(f"--set {item}: expected section.key=value, e.g. hull.voxel_size=0.02")
     key, raw = item.split("=", 1)
     try:

@@ -6,7 +6,12 @@ the offsets whose connectivity includes a step along the run axis. The run graph
 solved by min-label hooking with full pointer jumping (Shiloach-Vishkin style), which needs
 O(log runs) rounds whatever the shape: a long serpentine costs its number of runs, not its length.
 The root of every component is its first run in C order, so labels come out numbered by
-first voxel in C order, exactly as ``scipy.ndimage.label`` numbers them. Everything runs on
+first voxel in C order, exactly as ``scipy.ndimage.label`` numbers them.
+
+The run axis is the one along which the mask has the fewest runs (estimated on a sparse
+sample), when that saves more than the two transposes it costs: a tube laid across z has
+one-voxel runs along z but long ones along its own axis. The components are then renumbered
+by their first voxel in the original C order. Everything runs on
 the input's device from the same code; scipy is never imported.
 """
 
@@ -15,6 +20,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .errors import ConfigError, ShapeError, check_shape
@@ -35,6 +41,15 @@ _DENSE_WORDS = 4
 
 # Bytes held per run-graph edge while a batch of edges is built and hooked (a dozen int64s).
 _BYTES_PER_EDGE = 96
+
+# Volume-sized buffers at least this large come from numpy's allocator on the CPU (see _zeros).
+_LARGE_BYTES = 1 << 22
+
+# Another run axis is taken when it saves more runs than one per this many voxels: a run costs
+# about as much as this many voxels of the two transposes (mask in, labels out) it needs.
+_VOXELS_PER_RUN = 256
+# Every this many-th row of the other two axes is sampled to estimate the runs along an axis.
+_SAMPLE_STRIDE = 8
 
 
 @dataclass(frozen=True)
@@ -89,18 +104,46 @@ def connected_components(
     if numel == 0:
         return torch.zeros(mask.shape, dtype=label_dtype, device=mask.device), 0
 
-    row, start, stop = _runs(volume.reshape(X * Y, Z))  # (M,) each; a run covers [start, stop)
+    axis = _run_axis(volume)
+    # The volume with the run axis last, as (A, B, L); the neighbourhoods are symmetric under
+    # the swap of axes, so its components are the mask's.
+    if axis == 2:
+        runs_volume = volume
+    elif axis == 1:
+        runs_volume = _contiguous(volume.transpose(1, 2))  # (X, Z, Y)
+    else:
+        runs_volume = _contiguous(volume.reshape(X, Y * Z).t()).view(Y, Z, X)
+    A, B, L = runs_volume.shape
+    row, start, stop = _runs(runs_volume.reshape(A * B, L))  # (M,) each; a run covers [start, stop)
     if row.numel() == 0:
         return torch.zeros(mask.shape, dtype=label_dtype, device=mask.device), 0
     parent = torch.arange(row.numel(), device=mask.device)
     max_edges = config.chunk_bytes // _BYTES_PER_EDGE
-    for a, b in _edge_batches(row, start, stop, (X, Y, Z), offsets, max_edges):
+    for a, b in _edge_batches(row, start, stop, (A, B, L), offsets, max_edges):
         parent = _hook_and_compress(parent, a, b)
 
     is_root = parent == torch.arange(parent.numel(), device=parent.device)
     n = int(is_root.sum())
-    run_label = torch.cumsum(is_root, 0, dtype=label_dtype)[parent]  # (M,) roots are first runs, in C order
-    return _paint(row, start, stop, run_label, volume.shape).view(mask.shape), n
+    if axis == 2:
+        run_label = torch.cumsum(is_root, 0, dtype=label_dtype)[parent]  # (M,) roots are first runs, in C order
+        return _paint(row, start, stop, run_label, volume.shape).view(mask.shape), n
+    # A run's first voxel is also its first in the original C order (the run axis is one of its axes).
+    if axis == 1:
+        x = torch.div(row, Z, rounding_mode="floor")
+        first = x * (Y * Z) + start * Z + (row - x * Z)  # (M,)
+    else:
+        first = start * (Y * Z) + row
+    component_first = torch.full_like(first, numel).scatter_reduce_(0, parent, first, reduce="amin")
+    roots = is_root.nonzero().squeeze(1)  # (n,)
+    order = torch.argsort(component_first[roots])
+    root_label = torch.zeros(row.numel(), dtype=label_dtype, device=mask.device)
+    root_label[roots[order]] = torch.arange(1, n + 1, dtype=label_dtype, device=mask.device)
+    labels = _paint(row, start, stop, root_label[parent], (A, B, L))
+    if axis == 1:
+        labels = _contiguous(labels.transpose(1, 2))
+    else:
+        labels = _contiguous(labels.view(Y * Z, X).t())
+    return labels.view(mask.shape), n
 
 
 def components_touching(labels: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
@@ -159,6 +202,25 @@ def component_sizes(labels: torch.Tensor, n: int) -> torch.Tensor:
     return torch.bincount(flat, minlength=n + 1)
 
 
+def _zeros(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``torch.zeros``, but a large CPU buffer comes from numpy's allocator.
+
+    numpy's zeros are calloc'ed (pages nobody writes stay the shared zero page: a label volume
+    of a hull is mostly untouched rows) and advised into transparent huge pages, which fault
+    in several times faster than torch's 4 KiB pages: 12 ms against 70 ms for a 256^3 int32
+    volume on the development machine, more than the whole labelling of a body-like volume.
+    """
+    size = torch.empty((), dtype=dtype).element_size() * int(np.prod(shape))
+    if device.type != "cpu" or size < _LARGE_BYTES:
+        return torch.zeros(shape, dtype=dtype, device=device)
+    return torch.from_numpy(np.zeros(shape, dtype=torch.empty((), dtype=dtype).numpy().dtype))
+
+
+def _contiguous(tensor: torch.Tensor) -> torch.Tensor:
+    """``tensor.contiguous()`` into a buffer from ``_zeros`` (huge pages on the CPU)."""
+    return _zeros(tuple(tensor.shape), tensor.dtype, tensor.device).copy_(tensor)
+
+
 def _paint(
     row: torch.Tensor, start: torch.Tensor, stop: torch.Tensor, value: torch.Tensor, shape: tuple[int, int, int]
 ) -> torch.Tensor:
@@ -173,16 +235,38 @@ def _paint(
     painted = used.numel() if compact else X * Y
     # +value at each run's first voxel, -value just past its last, then one prefix sum over the
     # block (a run that ends a row cancels at the start of the next one).
-    flat = torch.zeros(painted * Z + 1, dtype=value.dtype, device=row.device)
+    flat = _zeros((painted * Z + 1,), value.dtype, row.device)
     flat.index_add_(0, slot * Z + start, value)
     flat.index_add_(0, slot * Z + stop, -value)
     flat.cumsum_(0)
     block = flat[:-1].view(painted, Z)
     if not compact:
         return block.view(X, Y, Z)
-    volume = torch.zeros(X * Y, Z, dtype=value.dtype, device=row.device)
+    volume = _zeros((X * Y, Z), value.dtype, row.device)
     volume[used] = block
     return volume.view(X, Y, Z)
+
+
+def _run_axis(volume: torch.Tensor) -> int:
+    """The axis (0, 1 or 2) to cut the (X, Y, Z) bool volume into runs along.
+
+    z unless another axis has fewer runs by more than one per ``_VOXELS_PER_RUN`` voxels; the run
+    counts are estimated on every ``_SAMPLE_STRIDE``-th line along each axis.
+    """
+    if volume.shape[0] == 1 or volume.numel() < _VOXELS_PER_RUN * 64:
+        return 2  # planar or small: nothing to win against the fixed cost of swapping
+    v = volume.view(torch.int8)
+    s = _SAMPLE_STRIDE
+    estimates = []
+    for axis in range(3):
+        lines = v.movedim(axis, 2)[::s, ::s]  # (A', B', L): a sample of the lines along `axis`
+        starts = lines[..., 0].sum() + (lines[..., 1:] > lines[..., :-1]).sum()
+        estimates.append(starts * (volume.numel() / (lines.numel() or 1)))
+    counts = torch.stack(estimates).tolist()
+    best = min(range(3), key=counts.__getitem__)
+    if counts[2] - counts[best] > volume.numel() / _VOXELS_PER_RUN:
+        return best
+    return 2
 
 
 def _runs(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -192,8 +276,7 @@ def _runs(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]
     # Row-wise differences with a zero on both sides: +1 where a run starts, -1 one past its end,
     # alternating in C order. The buffer is padded to whole 8-byte words, for the scan below.
     width = R * (Z + 1)
-    buffer = torch.empty(-(-width // 8) * 8, dtype=torch.int8, device=rows.device)
-    buffer[width:] = 0
+    buffer = _zeros((-(-width // 8) * 8,), torch.int8, rows.device)
     edges = buffer[:width].view(R, Z + 1)
     edges[:, 0] = v[:, 0]
     torch.sub(v[:, 1:], v[:, :-1], out=edges[:, 1:Z])
@@ -221,7 +304,8 @@ def _edge_batches(
 ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
     """Edges (a, b) between touching runs, a < b in C order, in batches of about ``max_edges``.
 
-    Runs are also taken ``max_edges`` at a time, so that no temporary outgrows the batch budget.
+    Runs are also taken ``max_edges`` at a time, so that no temporary outgrows the batch budget;
+    the offsets of a small volume are searched together, since there the cost is per operation.
     """
     X, Y, Z = shape
     R, M = X * Y, row.numel()
@@ -235,36 +319,47 @@ def _edge_batches(
     row_count = torch.bincount(row, minlength=R)  # (R,)
     row_first = torch.cumsum(row_count, 0) - row_count
     rank = torch.arange(M, device=device) - row_first[row]  # (M,) place of each run in its row
-    row_ids = torch.arange(R, device=device)
-    row_x = torch.div(row_ids, Y, rounding_mode="floor")
-    row_y = row_ids - row_x * Y
+    run_x = torch.div(row, Y, rounding_mode="floor")
+    run_y = row - run_x * Y
+    # Groups of (runs that may touch something in the row dx, dy on, dx * Y + dy, widen).
+    groups: list[list[tuple[torch.Tensor, int, int]]] = [[]]
+    grouped = 0
+    for dx, dy, widen in offsets:
+        live = (run_x + dx < X) & (run_y + dy >= 0) & (run_y + dy < Y)
+        live &= row_count[torch.where(live, row + (dx * Y + dy), 0)] > 0
+        sources = live.nonzero().squeeze(1)
+        for chunk in range(0, sources.numel(), max_edges):
+            source = sources[chunk:chunk + max_edges]
+            if grouped + source.numel() > max_edges:
+                groups.append([])
+                grouped = 0
+            groups[-1].append((source, dx * Y + dy, widen))
+            grouped += source.numel()
     pending: list[tuple[torch.Tensor, torch.Tensor]] = []
     pending_edges = 0
-    for dx, dy, widen in offsets:
-        # Per row (R,): where its target row's runs begin and end, and how far its keys shift.
-        target = row_ids + (dx * Y + dy)
-        live = (row_x + dx < X) & (row_y + dy >= 0) & (row_y + dy < Y)
-        target = torch.where(live, target, 0)
-        live &= row_count[target] > 0
-        target_first, target_end = row_first[target], row_first[target] + row_count[target]
-        shift = (target - row_ids) * stride
-        sources = live[row].nonzero().squeeze(1)  # the runs that may touch something
-        for chunk in range(0, sources.numel(), max_edges):
-            source = sources[chunk:chunk + max_edges]  # (M',)
-            source_row = row[source]
-            begin, end, move = target_first[source_row], target_end[source_row], shift[source_row]
-            # The touching runs of the target row are the slice [first, last) of the sorted runs.
-            # Neighbouring rows mostly repeat each other's runs, so guess the run of equal rank.
-            guess = torch.minimum(begin + rank[source], end)
-            first = _search(key_end, key_start[source + 1] + move - widen, guess, right=False)
-            guess = torch.minimum(first + 1, end)
-            last = _search(key_start, key_end[source + 1] + move + widen, guess, right=True)
-            for a, b in _expand(source, first, (last - first).clamp_min(0), max_edges):
-                pending.append((a, b))
-                pending_edges += a.numel()
-                if pending_edges >= max_edges:
-                    yield torch.cat([p[0] for p in pending]), torch.cat([p[1] for p in pending])
-                    pending, pending_edges = [], 0
+    for group in groups:
+        if not group:
+            continue
+        source = torch.cat([g[0] for g in group])  # (M',)
+        sizes = torch.tensor([g[0].numel() for g in group], device=device)
+        shift = torch.repeat_interleave(torch.tensor([g[1] for g in group], device=device), sizes)
+        widen = torch.repeat_interleave(torch.tensor([g[2] for g in group], device=device), sizes)
+        target = row[source] + shift
+        begin = row_first[target]
+        end = begin + row_count[target]
+        move = shift * stride
+        # The touching runs of the target row are the slice [first, last) of the sorted runs.
+        # Neighbouring rows mostly repeat each other's runs, so guess the run of equal rank.
+        guess = torch.minimum(begin + rank[source], end)
+        first = _search(key_end, key_start[source + 1] + move - widen, guess, right=False)
+        guess = torch.minimum(first + 1, end)
+        last = _search(key_start, key_end[source + 1] + move + widen, guess, right=True)
+        for a, b in _expand(source, first, (last - first).clamp_min(0), max_edges):
+            pending.append((a, b))
+            pending_edges += a.numel()
+            if pending_edges >= max_edges:
+                yield torch.cat([p[0] for p in pending]), torch.cat([p[1] for p in pending])
+                pending, pending_edges = [], 0
     if pending:
         yield torch.cat([p[0] for p in pending]), torch.cat([p[1] for p in pending])
 

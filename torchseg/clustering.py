@@ -88,7 +88,7 @@ class ClusteringConfig:
 
     threshold_sigmas: float = 4.0
     """a pair is non-rigid once its distances vary more than noise would at this many sigma (chi-square, all frames)"""
-    floor_m: float = 0.004
+    floor_m: float = 0.002
     """change (m) between two frames that flags a pair of noise-free points: covers what the noise model misses"""
     chunk_bytes: int = 256 * 2**20
     """memory budget (bytes) of the (frames, N, N) pair intermediates of one chunk of frames"""

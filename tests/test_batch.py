@@ -152,18 +152,24 @@ def test_without_ray_the_same_outputs_one_after_another(scenes, references, ray_
     assert "Ray is not installed" in capsys.readouterr().err and not (tmp_path / "other" / "summary.csv").exists()
 
 
-def test_interrupt_leaves_complete_run_folders_and_resumes(scenes, tmp_path, monkeypatch):
-    from torchseg.outputs import report
+def _interrupted_at_call(real, n: int):
+    """``real``, except that its n-th call raises KeyboardInterrupt (Ctrl-C at that moment)."""
+    calls = []
 
-    real, calls = report.write_report, []
-
-    def interrupted_on_second_scene(*args, **kwargs):
+    def wrapped(*args, **kwargs):
         calls.append(1)
-        if len(calls) == 2:
+        if len(calls) == n:
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(report, "write_report", interrupted_on_second_scene)
+    return wrapped
+
+
+def test_interrupt_leaves_complete_run_folders_and_resumes(scenes, tmp_path, monkeypatch):
+    from torchseg.outputs import report
+
+    real = report.write_report
+    monkeypatch.setattr(report, "write_report", _interrupted_at_call(real, 2))
     runs = tmp_path / "runs"
     args = [str(scenes / n) for n in SCENES] + ["--out", str(runs), "--no-ray", *QUICK]
     assert batch.main(args) == 130
@@ -223,15 +229,8 @@ def test_scene_discovery(scenes, tmp_path, capsys):
 
 def test_interrupt_on_ray_cancels_the_running_scenes(ray_runtime, scenes, tmp_path, monkeypatch):
     # last in the module: the cancelled tasks may cost the runtime its warm workers
-    real, calls = ray_runtime.wait, []
-
-    def interrupted_at_the_first_wait(*args, **kwargs):  # Ctrl-C just after the scenes were sent off
-        calls.append(1)
-        if len(calls) == 1:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(ray_runtime, "wait", interrupted_at_the_first_wait)
+    # Ctrl-C just after the scenes were sent off
+    monkeypatch.setattr(ray_runtime, "wait", _interrupted_at_call(ray_runtime.wait, 1))
     runs = tmp_path / "runs"
     assert batch.main([str(scenes / n) for n in SCENES] + ["--out", str(runs), *QUICK]) == 130
     rows = _summary(runs)

@@ -116,15 +116,18 @@ def box(extents, centre=(0, 0, 0)) -> trimesh.Trimesh:
     return trimesh.creation.box(extents=extents, transform=trimesh.transformations.translation_matrix(centre))
 
 
-def _point_along(mesh: trimesh.Trimesh, direction) -> trimesh.Trimesh:
+def rotation_from_z(direction) -> np.ndarray:
+    """The rotation (3, 3) that turns the local +z axis onto ``direction`` (3,) by the shortest arc."""
     d = np.asarray(direction, dtype=float)
     d = d / np.linalg.norm(d)
     z = np.array([0.0, 0.0, 1.0])
     axis = np.cross(z, d)
     s = np.linalg.norm(axis)
     if s < 1e-12:
-        R = np.eye(3) if d[2] > 0 else rotation([1, 0, 0], np.pi)
-    else:
-        R = rotation(axis / s, np.arctan2(s, z @ d))
-    mesh.apply_transform(homogeneous(R))
+        return np.eye(3) if d[2] > 0 else rotation([1, 0, 0], np.pi)
+    return rotation(axis / s, np.arctan2(s, z @ d))
+
+
+def _point_along(mesh: trimesh.Trimesh, direction) -> trimesh.Trimesh:
+    mesh.apply_transform(homogeneous(rotation_from_z(direction)))
     return mesh

@@ -29,7 +29,7 @@ import math
 import numpy as np
 import trimesh
 
-from .body import Body, Segment, box, capsule, ellipsoid, homogeneous, rotation, spindle
+from .body import Body, Segment, box, capsule, ellipsoid, homogeneous, rotation, rotation_from_z, spindle
 from .presets import CameraSpec, Preset, _ball, _root
 
 FAMILIES = ("chain", "hand", "quadruped", "humanoid", "robot")
@@ -114,20 +114,9 @@ def _limb(rng, length: float, radius: float, direction, kinds=None) -> tuple[tri
         second = capsule(half, radius * 0.9, d2).apply_translation([0, 0, half])
         m = trimesh.boolean.union([first, second], engine="manifold")
         end = np.array([0, 0, half]) + half * d2
-    R = _rotation_from_z(direction)
+    R = rotation_from_z(direction)
     m.apply_transform(homogeneous(R))
     return m, R @ end
-
-
-def _rotation_from_z(direction) -> np.ndarray:
-    d = np.asarray(direction, dtype=float)
-    d = d / np.linalg.norm(d)
-    z = np.array([0.0, 0.0, 1.0])
-    axis = np.cross(z, d)
-    s = np.linalg.norm(axis)
-    if s < 1e-12:
-        return np.eye(3) if d[2] > 0 else rotation([1, 0, 0], np.pi)
-    return rotation(axis / s, math.atan2(s, z @ d))
 
 
 def _unit(v) -> np.ndarray:
@@ -144,7 +133,7 @@ def _perpendicular(rng, d) -> np.ndarray:
 def _housing(axis, radius: float, width: float, centre) -> trimesh.Trimesh:
     """A motor housing: a cylinder of ``radius`` and ``width`` along ``axis`` centred at ``centre``."""
     m = trimesh.creation.cylinder(radius=radius, height=width, sections=24)
-    m.apply_transform(homogeneous(_rotation_from_z(axis)))
+    m.apply_transform(homogeneous(rotation_from_z(axis)))
     return m.apply_translation(centre)
 
 

@@ -381,7 +381,7 @@ def test_tracked_region_sheds_the_neighbour(monkeypatch):
     """The hull near the forearm's point holds part of the upper arm and hand; tracking the region
     drops most of those voxels and keeps the forearm's own, and every frame is refined against
     that one final region."""
-    import torchseg.motion_search as ms
+    import torchseg.motion_search.tracking as ms
 
     syn, grid, hulls = _carved("arm_hand", fractions=True)
     truth = syn.truth

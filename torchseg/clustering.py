@@ -78,7 +78,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from .errors import ConfigError, ShapeError
+from .errors import ShapeError, check_number
 from .triangulation import Tracks
 
 
@@ -94,12 +94,9 @@ class ClusteringConfig:
     """memory budget (bytes) of the (frames, N, N) pair intermediates of one chunk of frames"""
 
     def __post_init__(self):
-        if not (self.threshold_sigmas > 0 and math.isfinite(self.threshold_sigmas)):
-            raise ConfigError(f"threshold_sigmas: expected a finite number > 0, got {self.threshold_sigmas}")
-        if not (self.floor_m > 0 and math.isfinite(self.floor_m)):
-            raise ConfigError(f"floor_m: expected a finite number > 0, got {self.floor_m}")
-        if self.chunk_bytes < 1:
-            raise ConfigError(f"chunk_bytes: expected a positive integer, got {self.chunk_bytes}")
+        check_number("clustering.threshold_sigmas", self.threshold_sigmas, above=0)
+        check_number("clustering.floor_m", self.floor_m, above=0)
+        check_number("clustering.chunk_bytes", self.chunk_bytes, integer=True, minimum=1)
 
     @property
     def floor_variance(self) -> float:

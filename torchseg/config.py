@@ -16,7 +16,7 @@ from pathlib import Path
 import tomllib
 
 from .clustering import ClusteringConfig
-from .errors import ConfigError, check_number, plain
+from .errors import ConfigError, check_flag, check_number, plain
 from .exports.physics import ExportConfig
 from .hull import HullConfig
 from .kinematics import KinematicsConfig
@@ -48,8 +48,8 @@ class OutputConfig:
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
-            if f.name != "frame_time" and not isinstance(getattr(self, f.name), bool):
-                raise ConfigError(f"output.{f.name}: expected true or false, got {plain(getattr(self, f.name))}")
+            if f.name != "frame_time":
+                check_flag(f"output.{f.name}", getattr(self, f.name))
         check_number("output.frame_time", self.frame_time, above=0)
 
 
@@ -73,8 +73,8 @@ class Config:
     def __post_init__(self):
         if not isinstance(self.device, str) or self.device.split(":")[0] not in DEVICES:
             raise ConfigError(f"device: expected one of {list(DEVICES)}, got {plain(self.device)}")
-        if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 0:
-            raise ConfigError(f"threads: expected an integer >= 0 (0: from the free cores), got {self.threads!r}")
+        check_number("threads", self.threads, integer=True, minimum=0,
+                     expected="an integer >= 0 (0: from the free cores)")
 
 
 # the settings outside any section, in the order config.toml lists them

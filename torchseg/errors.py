@@ -45,22 +45,36 @@ class SceneError(TorchsegError, ValueError):
 
 
 def check_number(name: str, value, *, integer: bool = False, minimum: float | None = None,
-                 above: float | None = None, maximum: float | None = None) -> None:
+                 above: float | None = None, maximum: float | None = None, expected: str | None = None) -> None:
     """Raise ``ConfigError`` unless ``value`` is a finite number (an int when ``integer``; never a bool)
     with ``value >= minimum``, ``value > above`` and ``value <= maximum`` (each when given).
 
-    For configs' ``__post_init__``: ``check_number("hull.voxel_size", v, above=0)`` ->
-    "hull.voxel_size: expected a finite number > 0, got 0.0".
+    The one range check of every config's ``__post_init__``: ``check_number("hull.voxel_size", v, above=0)`` ->
+    "hull.voxel_size: expected a finite number > 0, got 0.0". ``expected`` words the requirement
+    instead where a section's messages have their own wording ("a positive number").
     """
     kinds = (int,) if integer else (int, float)
     ok = isinstance(value, kinds) and not isinstance(value, bool) and math.isfinite(value)
     ok = ok and (minimum is None or value >= minimum) and (above is None or value > above)
     ok = ok and (maximum is None or value <= maximum)
     if not ok:
-        bounds = [f">= {minimum}" if minimum is not None else "", f"> {above}" if above is not None else "",
-                  f"<= {maximum}" if maximum is not None else ""]
-        what = ("an integer" if integer else "a finite number") + " " + " and ".join(b for b in bounds if b)
-        raise ConfigError(f"{name}: expected {what}, got {plain(value)}")
+        if expected is None:
+            bounds = [f">= {minimum}" if minimum is not None else "", f"> {above}" if above is not None else "",
+                      f"<= {maximum}" if maximum is not None else ""]
+            expected = ("an integer" if integer else "a finite number") + " " + " and ".join(b for b in bounds if b)
+        raise ConfigError(f"{name}: expected {expected}, got {plain(value)}")
+
+
+def check_choice(name: str, value, choices) -> None:
+    """Raise ``ConfigError`` unless ``value`` is one of ``choices``: "name: expected one of [...], got 'x'"."""
+    if isinstance(value, bool) or value not in choices:
+        raise ConfigError(f"{name}: expected one of {list(choices)}, got {plain(value)}")
+
+
+def check_flag(name: str, value) -> None:
+    """Raise ``ConfigError`` unless ``value`` is a bool: "name: expected true or false, got 'yes'"."""
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name}: expected true or false, got {plain(value)}")
 
 
 def plain(value) -> str:
@@ -107,6 +121,14 @@ def check_finite(name: str, tensor: torch.Tensor) -> None:
     if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
         bad = (~torch.isfinite(tensor)).nonzero()[0].tolist()
         raise ShapeError(f"{name}: expected finite values, got a non-finite value at index {bad}")
+
+
+def check_all_finite(named: dict[str, torch.Tensor]) -> None:
+    """``check_finite`` of every ``{name: tensor}`` with one host sync when all are finite."""
+    flags = [torch.isfinite(t).all() for t in named.values() if t.is_floating_point() and t.numel()]
+    if flags and not bool(torch.stack(flags).all()):
+        for name, tensor in named.items():
+            check_finite(name, tensor)
 
 
 def _fmt(expected: Sequence[int | str | None]) -> str:

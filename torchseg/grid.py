@@ -3,6 +3,10 @@
 Voxel [i, j, k] has its centre at ``origin + voxel_size * (i, j, k)``, index order
 x, y, z (FORMAT.md). A grid is device-free (plain floats); a ``Volume`` pairs a grid
 with an occupancy tensor (X, Y, Z) bool on some device.
+
+The voxel a point lands in is the one whose cell ``[i - 1/2, i + 1/2)`` (per axis, in
+voxel units) holds it: index ``floor(x + 1/2)``, halves round up (``nearest_index``,
+``VoxelGrid.voxel_of``). The scorer and the segmentation's voxel tests share this rule.
 """
 
 from __future__ import annotations
@@ -13,6 +17,18 @@ from dataclasses import dataclass
 import torch
 
 from .errors import ShapeError, check_shape
+
+#: what ``nearest_index`` adds before flooring; kernels that fold it into an affine map add it there
+HALF = 0.5
+
+
+def nearest_index(index: torch.Tensor) -> torch.Tensor:
+    """The voxel a point at continuous voxel coordinates index (*, 3) lands in: ``floor(index + 1/2)``, float.
+
+    Halves round up (not to even, as ``torch.round`` does), so every point of the cell
+    ``[i - 1/2, i + 1/2)`` lands in voxel i. Not clamped to any grid.
+    """
+    return torch.floor(index + HALF)
 
 
 @dataclass(frozen=True)
@@ -74,6 +90,10 @@ class VoxelGrid:
         """World points (*, 3) to continuous voxel coordinates (*, 3); round for the nearest voxel."""
         check_shape("xyz", xyz, ("*", 3))
         return (xyz - self.origin_tensor(xyz.device, xyz.dtype)) / self.voxel_size
+
+    def voxel_of(self, xyz: torch.Tensor) -> torch.Tensor:
+        """Indices (*, 3) long of the voxels world points (*, 3) land in (``nearest_index``); not clamped."""
+        return nearest_index(self.world_to_index(xyz)).long()
 
     def subdivide(self, factor: int) -> VoxelGrid:
         """The grid ``factor`` times finer whose voxels tile the same cells.

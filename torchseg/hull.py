@@ -24,7 +24,16 @@ import torch
 from kornia.geometry.calibration import distort_points
 
 from .cameras import Cameras
-from .errors import ConfigError, SceneError, ShapeError, TorchsegWarning, check_number, check_shape, plain
+from .errors import (
+    ConfigError,
+    SceneError,
+    ShapeError,
+    TorchsegWarning,
+    check_choice,
+    check_flag,
+    check_number,
+    check_shape,
+)
 from .grid import VoxelGrid
 from .scene import Scene
 
@@ -86,18 +95,13 @@ class HullConfig:
 
     def __post_init__(self):
         check_number("hull.voxel_size", self.voxel_size, above=0)
-        if not isinstance(self.fractions, bool):
-            raise ConfigError(f"hull.fractions: expected true or false, got {plain(self.fractions)}")
+        check_flag("hull.fractions", self.fractions)
         for name, low in (("max_disagreeing_views", 0), ("min_views", 1), ("coarse_factor", 1), ("supersample", 1),
                           ("chunk_bytes", 2**16), ("max_grid_bytes", 2**16)):
             check_number(f"hull.{name}", getattr(self, name), integer=True, minimum=low)
-        if self.outside_image not in OUTSIDE_IMAGE:
-            raise ConfigError(f"hull.outside_image: expected one of {list(OUTSIDE_IMAGE)}, "
-                              f"got {plain(self.outside_image)}")
+        check_choice("hull.outside_image", self.outside_image, OUTSIDE_IMAGE)
         check_number("hull.coarse_margin_px", self.coarse_margin_px, minimum=0)
-        if self.missing_silhouettes not in MISSING_SILHOUETTES:
-            raise ConfigError(f"hull.missing_silhouettes: expected one of {list(MISSING_SILHOUETTES)}, "
-                              f"got {plain(self.missing_silhouettes)}")
+        check_choice("hull.missing_silhouettes", self.missing_silhouettes, MISSING_SILHOUETTES)
         check_number("hull.disagreement", self.disagreement, above=0, maximum=1)
         check_number("hull.max_absent_views", self.max_absent_views, integer=True, minimum=0)
 

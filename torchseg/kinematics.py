@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import torch
 
-from .errors import ConfigError, ShapeError, check_finite, check_shape
+from .errors import ConfigError, ShapeError, check_choice, check_finite, check_number, check_shape
 from .grid import VoxelGrid
 from .motion import RigidMotion, rotation_angle
 
@@ -60,22 +60,15 @@ class KinematicsConfig:
     """Memory budget (bytes) of the nearest-voxel search between segments that do not touch."""
 
     def __post_init__(self):
-        if self.connectivity not in CONNECTIVITIES:
-            raise ConfigError(f"kinematics.connectivity: expected one of {list(CONNECTIVITIES)}, "
-                              f"got {self.connectivity!r}")
+        check_choice("kinematics.connectivity", self.connectivity, CONNECTIVITIES)
         for name in ("min_rotation_deg", "hinge_tolerance_deg", "rigid_rotation_deg",
                      "rigid_translation_voxels", "contact_weight_mm", "ball_min_spread"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and not isinstance(value, bool)
-                    and math.isfinite(value) and value >= 0):
-                raise ConfigError(f"kinematics.{name}: expected a finite number >= 0, got {value!r}")
-        if self.rigid_rotation_deg > self.min_rotation_deg:
-            raise ConfigError(f"kinematics.rigid_rotation_deg: expected at most min_rotation_deg "
-                              f"({self.min_rotation_deg}), got {self.rigid_rotation_deg!r}")
+            check_number(f"kinematics.{name}", getattr(self, name), minimum=0)
+        check_number("kinematics.rigid_rotation_deg", self.rigid_rotation_deg, maximum=self.min_rotation_deg,
+                     expected=f"at most min_rotation_deg ({self.min_rotation_deg})")
         if self.root is not None and (not isinstance(self.root, int) or isinstance(self.root, bool)):
             raise ConfigError(f"kinematics.root: expected a segment id (int) or None, got {self.root!r}")
-        if not isinstance(self.chunk_bytes, int) or isinstance(self.chunk_bytes, bool) or self.chunk_bytes < 2**16:
-            raise ConfigError(f"kinematics.chunk_bytes: expected an integer >= 65536, got {self.chunk_bytes!r}")
+        check_number("kinematics.chunk_bytes", self.chunk_bytes, integer=True, minimum=2**16)
 
 
 @dataclass(frozen=True)

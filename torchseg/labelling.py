@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .errors import ConfigError, ShapeError, check_shape
+from .errors import ConfigError, ShapeError, check_number, check_shape
 
 # Neighbouring rows, each as (dx, dy, widen), that a run's row reaches among the rows after it.
 # A run [s, e] in row (x, y) touches a run [s', e'] in row (x + dx, y + dy) when
@@ -60,8 +60,7 @@ class LabellingConfig:
     """Memory budget (bytes) per batch of run-graph edges; volume-sized buffers (int8, output) come on top."""
 
     def __post_init__(self):
-        if self.chunk_bytes < _BYTES_PER_EDGE:
-            raise ConfigError(f"chunk_bytes: expected at least {_BYTES_PER_EDGE}, got {self.chunk_bytes}")
+        check_number("labelling.chunk_bytes", self.chunk_bytes, integer=True, minimum=_BYTES_PER_EDGE)
 
 
 def connected_components(

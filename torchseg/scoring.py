@@ -10,8 +10,8 @@ Conventions:
 
 - ``nearest``: a moved point is inside when the voxel whose cell
   ``[i - 1/2, i + 1/2)`` (per axis, in voxel units) holds it is occupied: the index is
-  ``floor(x + 1/2)``, halves round up. Points outside the grid count as outside. Not
-  differentiable.
+  ``floor(x + 1/2)``, halves round up (``grid.nearest_index``, the rule the segmentation's
+  voxel tests use too). Points outside the grid count as outside. Not differentiable.
 - ``trilinear``: ``torch.nn.functional.grid_sample`` with ``align_corners=True``, so
   normalised -1 and +1 are the *centres* of the first and last voxels (which matches the
   voxel-centre convention exactly), and ``padding_mode="zeros"`` on a grid padded by one
@@ -25,6 +25,11 @@ candidate-point evaluation costs 9 multiply-adds, a clamp and one gather. ``back
 runs this as a chain of tensor ops in cache-sized blocks; ``backend="compiled"`` fuses it
 into one kernel with ``torch.compile`` (3-5x faster on CPU; one compile of 5-30 s per process,
 dtype and score kind (overlap or agreement); eager fallback with a warning if compiling fails).
+
+Inputs are checked where they enter (``score_rigid_motions``, ``OccupancyTarget``,
+``ScoredRegion``), each with at most one host sync; ``ScoredRegion.score``, the searches'
+hot path, trusts its candidates and never waits on the device: its bounds and strides are
+built once per target, and an empty region's zero score is a ``torch.where``.
 """
 
 from __future__ import annotations
@@ -36,7 +41,8 @@ import weakref
 import torch
 import torch.nn.functional as F
 
-from .errors import ConfigError, ShapeError, TorchsegWarning, check_finite, check_shape
+from .errors import ConfigError, ShapeError, TorchsegWarning, check_all_finite, check_finite, check_shape
+from .grid import HALF, nearest_index
 
 MODES = ("nearest", "trilinear")
 BACKENDS = ("eager", "compiled")
@@ -109,6 +115,7 @@ def score_rigid_motions(
     check_shape("origin", origin, (3,))
     if weights is not None:
         check_shape("weights", weights, (points.shape[0],))
+    check_all_finite({"R": R, "t": t})
     target = OccupancyTarget(occupancy, origin, voxel_size, dtype=points.dtype)
     region = target.region(points, weights, values)
     return region.score(R, t, mode, chunk_bytes=chunk_bytes, backend=backend, block_evaluations=block_evaluations)
@@ -128,10 +135,13 @@ class OccupancyTarget:
         if occupancy.dtype != torch.bool:
             if not occupancy.is_floating_point():
                 raise ShapeError(f"occupancy: expected dtype bool or floating, got {occupancy.dtype}")
-            check_finite("occupancy", occupancy)
-            if occupancy.numel() and (occupancy.min() < 0 or occupancy.max() > 1):
-                lo, hi = float(occupancy.min()), float(occupancy.max())
-                raise ShapeError(f"occupancy: expected float values in [0, 1], got range [{lo}, {hi}]")
+            if occupancy.numel():
+                lo, hi = occupancy.aminmax()  # NaN propagates: one sync checks finite and range
+                lo, hi = torch.stack([lo, hi]).tolist()
+                if not (math.isfinite(lo) and math.isfinite(hi)):
+                    check_finite("occupancy", occupancy)
+                if lo < 0 or hi > 1:
+                    raise ShapeError(f"occupancy: expected float values in [0, 1], got range [{lo}, {hi}]")
         voxel_size = float(voxel_size)
         if not (voxel_size > 0 and math.isfinite(voxel_size)):
             raise ShapeError(f"voxel_size: expected a positive finite number, got {voxel_size}")
@@ -151,6 +161,11 @@ class OccupancyTarget:
         X, Y, Z = self.shape
         self.strides = ((Y + 2) * (Z + 2), Z + 2, 1)
         self.index_dtype = torch.int32 if self.table.numel() < 2**31 else torch.int64
+        # built once here so that scoring never copies from the host
+        self.padded_size = torch.tensor(self.padded.shape, device=device, dtype=dtype)  # (3,)
+        self.stride_row = torch.tensor([self.strides], device=device, dtype=dtype)  # (1, 3)
+        self.upper = self.padded_size - 1  # (3,) clamp bounds of the compiled kernel
+        self.int_strides = torch.tensor(self.strides, device=device, dtype=torch.int32)
         # flat indices are formed in floating point; exact while below 2^mantissa
         if self.table.numel() >= 2 / torch.finfo(dtype).eps:
             raise ShapeError(f"occupancy: grid of {self.table.numel()} padded voxels is too large for {dtype}")
@@ -183,18 +198,21 @@ class OccupancyTarget:
         if mode not in MODES:
             raise ConfigError(f"mode: expected one of {MODES}, got {mode!r}")
         u = (points.to(device=self.device, dtype=self.dtype) - self.origin) / self.voxel_size + 1  # padded index
-        size = torch.tensor(self.padded.shape, device=self.device, dtype=self.dtype)
+        size = self.padded_size
         if mode == "nearest":
-            ijk = torch.minimum(torch.floor(u + 0.5).clamp_min(0), size - 1).long()
+            ijk = torch.minimum(nearest_index(u).clamp_min(0), size - 1).long()
             return self.padded[ijk.unbind(-1)]
         grid = (2 * u / (size - 1) - 1).flip(-1).reshape(1, 1, 1, -1, 3)  # (z, y, x) order
         s = F.grid_sample(self.padded[None, None], grid, mode="bilinear", padding_mode="zeros", align_corners=True)
         return s.reshape(-1)
 
     def region(self, points: torch.Tensor, weights: torch.Tensor | None = None,
-               values: torch.Tensor | None = None) -> ScoredRegion:
-        """Prepare region points (V, 3) (weights (V,), values (V,)) for scoring against this target."""
-        return ScoredRegion(self, points, weights, values)
+               values: torch.Tensor | None = None, validate: bool = True) -> ScoredRegion:
+        """Prepare region points (V, 3) (weights (V,), values (V,)) for scoring against this target.
+
+        ``validate=False`` skips the value checks (one host sync) for inputs the caller has checked.
+        """
+        return ScoredRegion(self, points, weights, values, validate)
 
 
 _TARGET_CACHE_SIZE = 8
@@ -205,9 +223,8 @@ class ScoredRegion:
     """Region points kept centred and in voxel units, for scoring candidate motions fast."""
 
     def __init__(self, target: OccupancyTarget, points: torch.Tensor, weights: torch.Tensor | None,
-                 values: torch.Tensor | None = None):
+                 values: torch.Tensor | None = None, validate: bool = True):
         check_shape("points", points, ("V", 3))
-        check_finite("points", points)
         dtype, device = target.dtype, target.device
         p = points.to(device=device, dtype=dtype)
         V = p.shape[0]
@@ -215,17 +232,12 @@ class ScoredRegion:
             w = torch.ones(V, device=device, dtype=dtype)
         else:
             check_shape("weights", weights, (V,))
-            check_finite("weights", weights)
             w = weights.to(device=device, dtype=dtype)
-            if V and bool((w < 0).any()):
-                raise ShapeError(f"weights: expected non-negative values, got minimum {float(w.min())}")
         if values is not None:
             check_shape("values", values, (V,))
-            check_finite("values", values)
             values = values.to(device=device, dtype=dtype)
-            if V and bool((values < 0).any() or (values > 1).any()):
-                raise ShapeError(f"values: expected values in [0, 1], got range "
-                                 f"[{float(values.min())}, {float(values.max())}]")
+        if validate and V:
+            self._validate(p, None if weights is None else w, values)
         self.values = values
         self.target = target
         self.count = V
@@ -235,7 +247,28 @@ class ScoredRegion:
         self.homogeneous = torch.cat([d, torch.ones(1, V, device=device, dtype=dtype)])  # (4, V)
         # normalised weights turn the gathered values into the score with one matvec
         self.unit_weights = w / total.clamp_min(torch.finfo(dtype).tiny)
-        self.positive = bool(total > 0)
+        # () bool on the device: a zero total weight scores 0, chosen by torch.where, not on the host
+        self.positive = total > 0
+
+    @staticmethod
+    def _validate(p: torch.Tensor, w: torch.Tensor | None, values: torch.Tensor | None) -> None:
+        """Finite points, weights >= 0, values in [0, 1]: one host sync when all hold."""
+        flags = [torch.isfinite(p).all()]
+        if w is not None:
+            flags += [torch.isfinite(w).all(), (w >= 0).all()]
+        if values is not None:
+            flags += [torch.isfinite(values).all(), ((values >= 0) & (values <= 1)).all()]
+        if bool(torch.stack(flags).all()):
+            return
+        check_finite("points", p)
+        if w is not None:
+            check_finite("weights", w)
+            if bool((w < 0).any()):
+                raise ShapeError(f"weights: expected non-negative values, got minimum {float(w.min())}")
+        if values is not None:
+            check_finite("values", values)
+            raise ShapeError(f"values: expected values in [0, 1], got range "
+                             f"[{float(values.min())}, {float(values.max())}]")
 
     def affine(self, R: torch.Tensor, t: torch.Tensor, offset: float) -> torch.Tensor:
         """Candidates R (K, 3, 3), t (K, 3) as affines (K, 3, 4) to voxel index + ``offset``."""
@@ -245,7 +278,11 @@ class ScoredRegion:
 
     def score(self, R, t, mode="nearest", *, chunk_bytes=DEFAULT_CHUNK_BYTES, backend="eager",
               block_evaluations=DEFAULT_BLOCK_EVALUATIONS) -> torch.Tensor:
-        """Scores (K,) of candidate motions R (K, 3, 3), t (K, 3); see ``score_rigid_motions``."""
+        """Scores (K,) of candidate motions R (K, 3, 3), t (K, 3); see ``score_rigid_motions``.
+
+        R and t must be finite (``score_rigid_motions`` checks them; the searches build them
+        from checked guesses): this hot path makes no host sync.
+        """
         if mode not in MODES:
             raise ConfigError(f"mode: expected one of {MODES}, got {mode!r}")
         if backend not in BACKENDS:
@@ -253,24 +290,22 @@ class ScoredRegion:
         if int(chunk_bytes) < 1 or int(block_evaluations) < 1:
             raise ConfigError(f"chunk_bytes and block_evaluations: expected >= 1, "
                               f"got {chunk_bytes}, {block_evaluations}")
-        check_finite("R", R)
-        check_finite("t", t)
         tg = self.target
         R = R.to(device=tg.device, dtype=tg.dtype)
         t = t.to(device=tg.device, dtype=tg.dtype)
         K = R.shape[0]
-        if K == 0 or self.count == 0 or not self.positive:
+        if K == 0 or self.count == 0:
             # kept on the autograd graph so that a caller's backward() still runs
             return torch.zeros(K, device=tg.device, dtype=tg.dtype) + 0 * (R.sum() + t.sum())
         if mode == "trilinear":
-            return self._trilinear(R, t, int(chunk_bytes))
-        # +1 for the padding, +1/2 so that truncation after clamping >= 0 is round-half-up
-        A = self.affine(R.detach(), t.detach(), 1.5)
-        if backend == "compiled" and _compiled_available():
-            out = _nearest_compiled(self, A)
-            if out is not None:
-                return out
-        return self._nearest_eager(A, int(chunk_bytes), int(block_evaluations))
+            out = self._trilinear(R, t, int(chunk_bytes))
+        else:
+            # +1 for the padding, + HALF so that flooring after clamping >= 0 is ``nearest_index``
+            A = self.affine(R.detach(), t.detach(), 1 + HALF)
+            out = _nearest_compiled(self, A) if backend == "compiled" and _compiled_available() else None
+            if out is None:
+                out = self._nearest_eager(A, int(chunk_bytes), int(block_evaluations))
+        return torch.where(self.positive, out, 0)
 
     def _nearest_eager(self, A: torch.Tensor, chunk_bytes: int, block_evaluations: int) -> torch.Tensor:
         tg = self.target
@@ -279,7 +314,7 @@ class ScoredRegion:
         elem = torch.finfo(tg.dtype).bits // 8
         per_candidate = V * (4 * elem + 8)  # (3, V) coordinates, (V,) index, gathered (V,)
         c = max(1, min(block_evaluations // max(V, 1), chunk_bytes // per_candidate))
-        strides = torch.tensor([tg.strides], device=tg.device, dtype=tg.dtype)  # (1, 3)
+        strides = tg.stride_row  # (1, 3)
         out = []
         for a in A.split(c):
             q = torch.matmul(a, self.homogeneous)  # (c, 3, V) padded index + 1/2
@@ -297,8 +332,7 @@ class ScoredRegion:
 
     def _trilinear(self, R: torch.Tensor, t: torch.Tensor, chunk_bytes: int) -> torch.Tensor:
         tg = self.target
-        size = torch.tensor(tg.shape, device=tg.device, dtype=tg.dtype) + 2
-        scale = (2 / (size - 1)).view(1, 3, 1)
+        scale = (2 / (tg.padded_size - 1)).view(1, 3, 1)
         A = self.affine(R, t, 1.0) * scale  # normalised (align_corners=True) coordinates + 1
         volume = tg.padded[None, None]  # (1, 1, X+2, Y+2, Z+2): X, Y, Z are D, H, W
         c = max(1, chunk_bytes // (self.count * _TRILINEAR_BYTES))
@@ -336,8 +370,7 @@ def _score_regions(points, R, t, occupancy, origin, voxel_size, mode, weights, v
     check_shape("t", t, (B, "K", 3))
     if R.shape[1] != t.shape[1]:
         raise ShapeError(f"R (B, K, 3, 3) and t (B, K, 3) need the same K, got {tuple(R.shape)} and {tuple(t.shape)}")
-    check_finite("R", R)
-    check_finite("t", t)
+    check_all_finite({"R": R, "t": t})
     origin = torch.as_tensor(origin, dtype=P.dtype, device=P.device)
     check_shape("origin", origin, (3,))
     tg = OccupancyTarget(occupancy, origin, voxel_size, dtype=P.dtype)
@@ -354,14 +387,13 @@ def _score_regions(points, R, t, occupancy, origin, voxel_size, mode, weights, v
     H = torch.cat([d.transpose(1, 2), torch.ones(B, 1, V, device=device, dtype=dtype)], 1)  # (B, 4, V)
     total = W.sum(1, keepdim=True)
     unit = W / total.clamp_min(torch.finfo(dtype).tiny)  # (B, V)
-    offset = 1.0 if mode == "trilinear" else 1.5  # padding; + 1/2 so that floor after clamping rounds half up
+    offset = 1.0 if mode == "trilinear" else 1 + HALF  # padding; + HALF so that floor after clamping rounds half up
     if mode == "nearest":
         R, t = R.detach(), t.detach()
     b = (R @ centroid[:, None, :, None]).squeeze(-1) + t  # (B, K, 3)
     A = torch.cat([R, ((b - tg.origin) / tg.voxel_size + offset)[..., None]], -1)  # (B, K, 3, 4)
-    size = torch.tensor(tg.shape, device=device, dtype=dtype) + 2
     if mode == "trilinear":
-        A = A * (2 / (size - 1)).view(3, 1)  # normalised (align_corners=True) coordinates + 1
+        A = A * (2 / (tg.padded_size - 1)).view(3, 1)  # normalised (align_corners=True) coordinates + 1
         volume = tg.padded[None, None]  # (1, 1, X+2, Y+2, Z+2): X, Y, Z are D, H, W
         budget = max(1, chunk_bytes // _TRILINEAR_BYTES)
     else:
@@ -497,9 +529,7 @@ def _nearest_compiled(region: ScoredRegion, A: torch.Tensor) -> torch.Tensor | N
     if region.values is not None:
         v = torch.zeros(Vp, device=tg.device, dtype=tg.dtype)
         v[:V] = region.values
-    X, Y, Z = tg.shape
-    hi = torch.tensor([X + 1, Y + 1, Z + 1], device=tg.device, dtype=tg.dtype)
-    strides = torch.tensor(tg.strides, device=tg.device, dtype=torch.int32)
+    hi, strides = tg.upper, tg.int_strides
     K = A.shape[0]
     c = _COMPILED_CANDIDATES
     Kp = -(-K // c) * c

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .errors import ConfigError, TorchsegWarning
+from .errors import TorchsegWarning, check_choice, check_number
 from .grid import VoxelGrid
 from .hull import Views
 from .labelling import connected_components
@@ -95,26 +95,16 @@ class SegmentationConfig:
     """memory budget (bytes) of the batched voxel-consistency test and of the resolution's splats"""
 
     def __post_init__(self):
-        if not (isinstance(self.placement_ratio, (int, float)) and self.placement_ratio >= 1
-                and math.isfinite(self.placement_ratio)):
-            raise ConfigError(f"segmentation.placement_ratio: expected a finite number >= 1, "
-                              f"got {self.placement_ratio!r}")
-        if self.refine_motions not in REFINE_CHOICES:
-            raise ConfigError(f"segmentation.refine_motions: expected one of {REFINE_CHOICES}, "
-                              f"got {self.refine_motions!r}")
-        if self.connectivity not in (6, 18, 26):
-            raise ConfigError(f"segmentation.connectivity: expected one of (6, 18, 26), got {self.connectivity!r}")
+        check_number("segmentation.placement_ratio", self.placement_ratio, minimum=1)
+        check_choice("segmentation.refine_motions", self.refine_motions, REFINE_CHOICES)
+        check_choice("segmentation.connectivity", self.connectivity, (6, 18, 26))
         for name in ("tolerance_voxels", "min_region_voxels", "max_new_segments", "resolution_iterations",
                      "chunk_bytes"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise ConfigError(f"segmentation.{name}: expected an integer >= 0, got {v!r}")
+            check_number(f"segmentation.{name}", getattr(self, name), integer=True, minimum=0)
         for name in ("seed_radius_voxels", "min_core_consistency", "new_segment_volume", "new_segment_fraction",
                      "resolution_step", "resolution_smoothness", "resolution_proximity",
                      "resolution_proximity_margin", "strict_share", "placement_distance"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
-                raise ConfigError(f"segmentation.{name}: expected a finite number >= 0, got {v!r}")
+            check_number(f"segmentation.{name}", getattr(self, name), minimum=0)
 
 
 @dataclass

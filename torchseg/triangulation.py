@@ -37,7 +37,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from .cameras import Cameras
-from .errors import ConfigError, ShapeError, check_shape
+from .errors import ShapeError, check_number, check_shape
 
 #: Scale of the median absolute deviation to the standard deviation of a normal variable.
 _MAD_TO_SIGMA = 1.4826
@@ -71,18 +71,15 @@ class TriangulationConfig:
     """memory budget (bytes) of the intermediates of one chunk of points"""
 
     def __post_init__(self):
-        if self.min_views < 2:
-            raise ConfigError(f"min_views: expected an integer >= 2, got {self.min_views}")
+        check_number("triangulation.min_views", self.min_views, integer=True, minimum=2)
         for name in ("gauss_newton_steps", "max_outlier_rounds", "undistort_iters"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"{name}: expected an integer >= 0, got {getattr(self, name)}")
+            check_number(f"triangulation.{name}", getattr(self, name), integer=True, minimum=0)
         for name in ("outlier_px", "outlier_ratio", "pixel_noise_floor_px", "min_depth", "points3d_sigma_m"):
-            if not getattr(self, name) >= 0:
-                raise ConfigError(f"{name}: expected a number >= 0, got {getattr(self, name)}")
-        if self.pixel_noise_px is not None and not self.pixel_noise_px > 0:
-            raise ConfigError(f"pixel_noise_px: expected None or a number > 0, got {self.pixel_noise_px}")
-        if self.chunk_bytes < 1:
-            raise ConfigError(f"chunk_bytes: expected a positive integer, got {self.chunk_bytes}")
+            check_number(f"triangulation.{name}", getattr(self, name), minimum=0)
+        if self.pixel_noise_px is not None:
+            check_number("triangulation.pixel_noise_px", self.pixel_noise_px, above=0,
+                         expected="None or a number > 0")
+        check_number("triangulation.chunk_bytes", self.chunk_bytes, integer=True, minimum=1)
 
 
 @dataclass(frozen=True)

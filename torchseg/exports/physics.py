@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ..errors import ConfigError, ShapeError, check_shape
+from ..errors import ConfigError, ShapeError, check_choice, check_number, check_shape
 from ..grid import VoxelGrid
 from ..kinematics import Kinematics
 
@@ -69,17 +69,11 @@ class ExportConfig:
     def __post_init__(self):
         for name in ("density", "effort_margin", "velocity_margin", "min_velocity", "dummy_mass_fraction",
                      "collision_threshold"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
-                raise ConfigError(f"export.{name}: expected a finite number > 0, got {value!r}")
-        if not (np.isfinite(self.damping) and self.damping >= 0):
-            raise ConfigError(f"export.damping: expected a finite number >= 0, got {self.damping!r}")
-        if self.collision not in COLLISION_METHODS:
-            raise ConfigError(f"export.collision: expected one of {list(COLLISION_METHODS)}, got {self.collision!r}")
-        if self.mesh_format not in MESH_FORMATS:
-            raise ConfigError(f"export.mesh_format: expected one of {list(MESH_FORMATS)}, got {self.mesh_format!r}")
-        if not (isinstance(self.collision_pieces, int) and self.collision_pieces >= 1):
-            raise ConfigError(f"export.collision_pieces: expected an integer >= 1, got {self.collision_pieces!r}")
+            check_number(f"export.{name}", getattr(self, name), above=0)
+        check_number("export.damping", self.damping, minimum=0)
+        check_choice("export.collision", self.collision, COLLISION_METHODS)
+        check_choice("export.mesh_format", self.mesh_format, MESH_FORMATS)
+        check_number("export.collision_pieces", self.collision_pieces, integer=True, minimum=1)
 
 
 class Inertials(NamedTuple):

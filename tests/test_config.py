@@ -76,3 +76,32 @@ def test_numbers_are_printed_plainly():
     with pytest.raises(ConfigError, match="device: expected one of"):
         config_module.Config(device=5)
     check_number("x", 2, integer=True, minimum=1, maximum=3)  # in range: no error
+
+
+def test_one_check_for_every_config():
+    import torch
+
+    from torchseg.errors import ShapeError, check_all_finite, check_choice, check_flag, check_number
+
+    with pytest.raises(ConfigError, match=r"^m.x: expected a positive number, got 0$"):
+        check_number("m.x", 0, above=0, expected="a positive number")
+    with pytest.raises(ConfigError, match=r"^m.mode: expected one of \['a', 'b'\], got 'c'$"):
+        check_choice("m.mode", "c", ("a", "b"))
+    with pytest.raises(ConfigError, match=r"^m.n: expected one of \[6, 26\], got True$"):
+        check_choice("m.n", True, (6, 26))  # a bool is not the number 1
+    with pytest.raises(ConfigError, match=r"^m.on: expected true or false, got 'yes'$"):
+        check_flag("m.on", "yes")
+    check_choice("m.mode", "a", ("a", "b"))
+    check_flag("m.on", False)
+    a, b = torch.zeros(3), torch.tensor([0.0, float("nan")])
+    with pytest.raises(ShapeError, match=r"^b: expected finite values, got a non-finite value at index \[1\]$"):
+        check_all_finite({"a": a, "b": b})
+    check_all_finite({"a": a, "i": torch.arange(3)})
+    # the sections' messages name the section and the field
+    from torchseg.clustering import ClusteringConfig
+    from torchseg.triangulation import TriangulationConfig
+
+    with pytest.raises(ConfigError, match=r"^clustering.floor_m: expected a finite number > 0, got -1.0$"):
+        ClusteringConfig(floor_m=-1.0)
+    with pytest.raises(ConfigError, match=r"^triangulation.pixel_noise_px: expected None or a number > 0, got 0$"):
+        TriangulationConfig(pixel_noise_px=0)

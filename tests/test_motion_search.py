@@ -562,3 +562,59 @@ def test_axis_search_scores_the_whole_circle_in_one_batch(toy, monkeypatch):
     monkeypatch.setattr(ms._Scorer, "coarse", counting)
     estimate_motion(points[0, :2], points[1, :2], region, hulls[1], TOY_GRID, truth[0], TOY_CONFIG, hulls[0])
     assert calls == [181]  # 2-degree steps round the full circle
+
+
+def test_distinct_starts_equal_the_greedy_loop():
+    from torchseg.motion_search import _distinct_best
+
+    g = torch.Generator().manual_seed(3)
+    for trial in range(20):
+        K = int(torch.randint(1, 60, (1,), generator=g))
+        scores = torch.randint(0, 5, (K,), generator=g).double()  # many ties
+        params = torch.rand(K, 2, generator=g, dtype=torch.float64)
+        separation, count = [0.05, 0.3, 2.0][trial % 3], 1 + trial % 4
+        order = torch.argsort(scores, descending=True, stable=True)[: count * 16]
+        chosen = [0]
+        for _ in range(count - 1):  # the greedy loop, one host decision per pick
+            ok = [all(float((params[order[j]] - params[order[c]]).norm()) >= separation for c in chosen)
+                  for j in range(len(order))]
+            if not any(ok):
+                break
+            chosen.append(ok.index(True))
+        assert _distinct_best(scores, params, separation, count).tolist() == order[chosen].tolist()
+
+
+def test_align_takes_v_to_w_without_branches():
+    from torchseg.motion_search import _align
+
+    g = torch.Generator().manual_seed(4)
+    v = torch.nn.functional.normalize(torch.randn(3, generator=g, dtype=torch.float64), dim=0)
+    w = torch.nn.functional.normalize(torch.randn(3, generator=g, dtype=torch.float64), dim=0)
+    R = _align(v, w)
+    torch.testing.assert_close(R @ v, w)
+    angle = math.acos(float(v @ w))
+    assert float(rotation_angle(R)) == pytest.approx(angle, abs=1e-9)  # the smallest rotation
+    assert torch.equal(_align(v, v.clone()), torch.eye(3, dtype=torch.float64))
+    half = _align(v, -v)
+    torch.testing.assert_close(half @ v, -v)
+    torch.testing.assert_close(half @ half, torch.eye(3, dtype=torch.float64))
+
+
+def test_stencil_moves_queued_between_syncs_change_nothing(toy, monkeypatch):
+    """On a device the stencils test "did the centre win" every few moves: the same motions, fewer syncs."""
+    import torchseg.motion_search.stencils as stencils
+
+    hulls, truth, points = toy
+    region = TOY_GRID.centres()[hulls[0] >= 0.5]
+    off = RigidMotion(axis_angle_to_matrix(torch.tensor([2.0, -1.5, 1.0]) * DEG), torch.tensor([0.004, -0.003, 0.002]))
+    start = off.compose(truth[3])
+    results = {}
+    for per_sync in (1, 2, 5):
+        monkeypatch.setitem(stencils._MOVES_PER_SYNC, "cpu", per_sync)
+        results[per_sync] = [refine_motion(region, hulls[3], TOY_GRID, start, TOY_CONFIG, ref_hull=hulls[0],
+                                           ref_points=points[0, :count], cur_points=points[3, :count])[0]
+                             for count in (0, 1)]  # the 6-D and the rotation stencil
+    for per_sync in (2, 5):
+        for a, b in zip(results[1], results[per_sync]):
+            assert torch.equal(a.R, b.R) and torch.equal(a.t, b.t)
+    assert float(motion_error(results[1][0], truth[3], region.mean(0))[0]) < 0.5 * DEG

@@ -404,3 +404,65 @@ def test_batch_empty_regions_and_bad_inputs():
         score_rigid_motions(regions, R, t, occ, origin, VS, weights=torch.ones(3, 40, dtype=torch.float64))
     with pytest.raises(ConfigError, match="mode"):
         score_rigid_motions(regions, R, t, occ, origin, VS, mode="cubic")
+
+
+class _NoSync:
+    """Counts tensor -> Python conversions (host syncs on a device) while active."""
+
+    NAMES = ("item", "__bool__", "__int__", "__float__", "__index__", "tolist", "numpy")
+
+    def __init__(self, monkeypatch):
+        self.calls = []
+        for name in self.NAMES:
+            original = getattr(torch.Tensor, name)
+            monkeypatch.setattr(torch.Tensor, name, self._counted(name, original))
+
+    def _counted(self, name, original):
+        def counted(tensor, *args, **kwargs):
+            self.calls.append(name)
+            return original(tensor, *args, **kwargs)
+        return counted
+
+
+@pytest.mark.parametrize("mode", ["nearest", "trilinear"])
+def test_score_makes_no_host_sync(monkeypatch, mode):
+    occ, origin, points, R, t = _scene(V=200, K=30)
+    weights = torch.rand(points.shape[0], dtype=points.dtype)
+    region = OccupancyTarget(occ, origin, VS, dtype=points.dtype).region(points, weights, values=None)
+    empty = OccupancyTarget(occ, origin, VS, dtype=points.dtype).region(points, torch.zeros_like(weights))
+    expected = score_rigid_motions(points, R, t, occ, origin, VS, mode, weights)
+    counter = _NoSync(monkeypatch)
+    scores = region.score(R, t, mode, block_evaluations=1000)  # several blocks
+    zero = empty.score(R, t, mode)
+    assert counter.calls == []
+    monkeypatch.undo()
+    assert torch.allclose(scores, expected, atol=1e-12) and torch.equal(zero, torch.zeros_like(zero))
+
+
+def test_nonfinite_candidates_are_refused_at_the_entry():
+    occ, origin, points, R, t = _scene(V=50, K=5)
+    bad = t.clone()
+    bad[2, 1] = math.inf
+    with pytest.raises(ShapeError, match=r"t: expected finite values, got a non-finite value at index \[2, 1\]"):
+        score_rigid_motions(points, R, bad, occ, origin, VS)
+    with pytest.raises(ShapeError, match=r"R: expected finite values"):
+        score_rigid_motions(points.expand(2, -1, -1), R.expand(2, -1, -1, -1).clone().fill_(math.nan),
+                            t.expand(2, -1, -1), occ, origin, VS)
+
+
+def test_one_rounding_rule_for_the_voxel_a_point_lands_in():
+    from torchseg.grid import VoxelGrid, nearest_index
+
+    # halves round up, not to even as torch.round does: 0.5 -> 1, 1.5 -> 2, 2.5 -> 3, -0.5 -> 0
+    u = torch.tensor([[0.5, 1.5, 2.5], [-0.5, 0.49, 1.51]], dtype=torch.float64)
+    assert nearest_index(u).tolist() == [[1.0, 2.0, 3.0], [0.0, 0.0, 2.0]]
+    assert torch.round(u).tolist() == [[0.0, 2.0, 2.0], [-0.0, 0.0, 2.0]]
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.25, (4, 4, 4))  # a binary step: the halves are exact
+    points = grid.index_to_world(u.abs())
+    assert grid.voxel_of(points).tolist() == [[1, 2, 3], [1, 0, 2]]
+    # the scorer's nearest lookup lands in the same voxels
+    occ = torch.zeros(4, 4, 4)
+    ijk = grid.voxel_of(points)
+    occ[ijk.unbind(-1)] = torch.tensor([0.25, 0.5])
+    target = OccupancyTarget(occ, grid.origin, grid.voxel_size, dtype=torch.float64)
+    assert target.sample(points, "nearest").tolist() == [0.25, 0.5]

@@ -11,7 +11,7 @@ hot path), inside ``segmentation.fold_frame`` (per folded frame), in the last fr
 CUDA device ``--cuda-debug`` adds ``torch.cuda.set_sync_debug_mode("warn")``, which
 reports those as well.
 
-    python tools/count_syncs.py [--preset arm_hand] [--size small] [--top 25] [--device cpu|cuda]
+    python tools/count_syncs.py [--preset arm_hand] [--size small] [--top 25] [--device cpu|cuda] [--as-device]
 """
 
 from __future__ import annotations
@@ -110,8 +110,14 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--top", type=int, default=25, help="call sites listed per phase")
     parser.add_argument("--cuda-debug", action="store_true", help="also torch.cuda.set_sync_debug_mode('warn')")
+    parser.add_argument("--as-device", action="store_true",
+                        help="on the CPU, queue the stencils' moves as on a CUDA device (same results)")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.as_device:
+        from torchseg.motion_search import stencils
+
+        stencils._MOVES_PER_SYNC["cpu"] = stencils._DEVICE_MOVES_PER_SYNC
 
     from torchseg import pipeline, scoring, segmentation
     from torchseg.config import load
@@ -129,7 +135,8 @@ def main() -> None:
     with tracer:
         pipeline.run(scene, config)
 
-    print(f"host syncs of a {args.preset}/{args.size} run on {args.device} (tensor -> Python value)")
+    policy = ", stencil moves queued as on a device" if args.as_device else ""
+    print(f"host syncs of a {args.preset}/{args.size} run on {args.device}{policy} (tensor -> Python value)")
     print(f"  {'phase':<16} {'calls':>7} {'syncs':>8} {'per call':>9}   (nested score() calls included)")
     for phase in ("score()", "fold_frame", "refine_history", "run"):
         n = tracer.total(phase)

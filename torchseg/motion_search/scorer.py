@@ -54,7 +54,9 @@ class _Scorer:
                 blurred = OccupancyTarget.cached(_blur(ref_hull.to(target.device), sigma, dtype),
                                                  grid.origin, grid.voxel_size, dtype=dtype)
                 values = blurred.sample(points, config.fine_mode)
-            self.fine_region = fine.region(points, weights, values)
+            # a blurred bool hull samples to values in [0, 1]: only a float reference needs its check
+            checked = ref_hull is not None and ref_hull.is_floating_point()
+            self.fine_region = fine.region(points, weights, values, validate=checked)
         else:
             self.fine_region = self.full
         self.centroid = self.full.centroid
@@ -166,7 +168,7 @@ def _band(region, grid: VoxelGrid, ref_hull, config: MotionSearchConfig, weights
     # the shell lies within r voxels of the region: dilate inside the region's box grown by r only
     lo = (idx.min(0).values - r).clamp_min(0)
     hi = torch.minimum(idx.max(0).values + r + 1, size)
-    (x0, y0, z0), (x1, y1, z1) = lo.tolist(), hi.tolist()
+    x0, y0, z0, x1, y1, z1 = torch.cat([lo, hi]).tolist()  # one sync for the box
     mask = torch.zeros((x1 - x0, y1 - y0, z1 - z0), dtype=torch.bool, device=device)
     mask[(idx - lo).unbind(-1)] = True
     grown = F.max_pool3d(mask[None, None].to(dtype), 2 * r + 1, 1, r)[0, 0] > 0

@@ -1,8 +1,11 @@
 """Local searches: distinct starts among scored candidates, and pattern searches (stencils) that halve their steps.
 
 A stencil scores the centre and one step either way along each axis, moves to the best and
-halves its step when the centre wins. The move is gathered on the device; the one host
-sync per move is the test "did the centre win", which ends the moves at a step size.
+halves its step when the centre wins. The move is gathered on the device; the host syncs
+only for the test "did the centre win", which ends the moves at a step size. A move made
+after the centre has won scores the same candidates again and stays put, so on a device
+(where a sync drains the queue) ``_moves_per_sync`` moves are queued per test, with the
+same result; on the CPU a sync costs nothing and every move is tested.
 """
 
 from __future__ import annotations
@@ -14,6 +17,21 @@ import torch
 from ..motion import RigidMotion, axis_angle_to_matrix
 from .config import MotionSearchConfig
 from .scorer import _pick, _Scorer
+
+
+#: moves queued between two tests "did the centre win", by device type (others: ``_DEVICE_MOVES_PER_SYNC``)
+_MOVES_PER_SYNC = {"cpu": 1}
+_DEVICE_MOVES_PER_SYNC = 2
+
+
+def _moves_per_sync(device: torch.device) -> int:
+    return _MOVES_PER_SYNC.get(device.type, _DEVICE_MOVES_PER_SYNC)
+
+
+def _batches(iterations: int, per_sync: int):
+    """Moves per test: ``iterations`` moves in all, ``per_sync`` at a time (the last batch may be shorter)."""
+    for done in range(0, iterations, per_sync):
+        yield min(per_sync, iterations - done)
 
 
 def _distinct_best(scores: torch.Tensor, params: torch.Tensor, separation: float, count: int) -> torch.Tensor:
@@ -49,12 +67,14 @@ def _stencil_rotation(scorer: _Scorer, R: torch.Tensor, motions, step: float,
     eye = torch.eye(3, device=scorer.device, dtype=scorer.dtype)
     offsets = torch.cat([torch.zeros(1, 3, device=scorer.device, dtype=scorer.dtype), eye, -eye])  # (7, 3)
     final = math.radians(config.final_rotation_step_deg)
+    per_sync = _moves_per_sync(scorer.device)
     while True:
-        for _ in range(config.stencil_iterations):
-            candidates = axis_angle_to_matrix(offsets * step) @ R
-            best = scorer.fine(motions(candidates)).argmax().reshape(1)
-            R = candidates.index_select(0, best)[0]
-            if not bool(best):
+        for moves in _batches(config.stencil_iterations, per_sync):
+            for _ in range(moves):
+                candidates = axis_angle_to_matrix(offsets * step) @ R
+                best = scorer.fine(motions(candidates)).argmax().reshape(1)
+                R = candidates.index_select(0, best)[0]
+            if not bool(best):  # the centre won: converged at this step (the moves after it stayed put)
                 break
         if step <= final:
             return R
@@ -72,15 +92,17 @@ def _stencil_free(scorer: _Scorer, motion: RigidMotion, rot_step: float, trans_s
     offsets = torch.cat([torch.zeros(1, 6, device=scorer.device, dtype=scorer.dtype), eye, -eye])  # (13, 6)
     final_rot = math.radians(config.final_rotation_step_deg)
     final_trans = config.final_translation_step * scorer.voxel_size
+    per_sync = _moves_per_sync(scorer.device)
     while True:
-        for _ in range(config.stencil_iterations):
-            centre = motion.apply(scorer.centroid[None])[0]
-            E = axis_angle_to_matrix(offsets[:, :3] * rot_step)
-            R = E @ motion.R
-            t = E @ (motion.t - centre) + centre + offsets[:, 3:] * trans_step
-            best = scorer.fine(RigidMotion(R, t)).argmax()
-            motion = _pick(RigidMotion(R, t), best)
-            if not bool(best):
+        for moves in _batches(config.stencil_iterations, per_sync):
+            for _ in range(moves):
+                centre = motion.apply(scorer.centroid[None])[0]
+                E = axis_angle_to_matrix(offsets[:, :3] * rot_step)
+                R = E @ motion.R
+                t = E @ (motion.t - centre) + centre + offsets[:, 3:] * trans_step
+                best = scorer.fine(RigidMotion(R, t)).argmax()
+                motion = _pick(RigidMotion(R, t), best)
+            if not bool(best):  # the centre won (the moves after it stayed put)
                 break
         if rot_step <= final_rot and trans_step <= final_trans:
             return motion

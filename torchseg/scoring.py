@@ -237,7 +237,7 @@ class ScoredRegion:
             check_shape("values", values, (V,))
             values = values.to(device=device, dtype=dtype)
         if validate and V:
-            self._validate(p, None if weights is None else w, values)
+            _check_region(p, None if weights is None else w, values)
         self.values = values
         self.target = target
         self.count = V
@@ -249,26 +249,6 @@ class ScoredRegion:
         self.unit_weights = w / total.clamp_min(torch.finfo(dtype).tiny)
         # () bool on the device: a zero total weight scores 0, chosen by torch.where, not on the host
         self.positive = total > 0
-
-    @staticmethod
-    def _validate(p: torch.Tensor, w: torch.Tensor | None, values: torch.Tensor | None) -> None:
-        """Finite points, weights >= 0, values in [0, 1]: one host sync when all hold."""
-        flags = [torch.isfinite(p).all()]
-        if w is not None:
-            flags += [torch.isfinite(w).all(), (w >= 0).all()]
-        if values is not None:
-            flags += [torch.isfinite(values).all(), ((values >= 0) & (values <= 1)).all()]
-        if bool(torch.stack(flags).all()):
-            return
-        check_finite("points", p)
-        if w is not None:
-            check_finite("weights", w)
-            if bool((w < 0).any()):
-                raise ShapeError(f"weights: expected non-negative values, got minimum {float(w.min())}")
-        if values is not None:
-            check_finite("values", values)
-            raise ShapeError(f"values: expected values in [0, 1], got range "
-                             f"[{float(values.min())}, {float(values.max())}]")
 
     def affine(self, R: torch.Tensor, t: torch.Tensor, offset: float) -> torch.Tensor:
         """Candidates R (K, 3, 3), t (K, 3) as affines (K, 3, 4) to voxel index + ``offset``."""
@@ -478,17 +458,29 @@ def _padded_regions(points, weights, values, mask):
         values = None if values is None else torch.where(valid, values.to(P), 0)
     if not P.is_floating_point():
         raise ShapeError(f"points: expected a floating dtype, got {P.dtype}")
-    check_finite("points", P)
     W = valid.to(P.dtype) if weights is None else weights * valid
-    check_finite("weights", W)
-    if bool((W < 0).any()):
-        raise ShapeError(f"weights: expected non-negative values, got minimum {float(W.min())}")
+    _check_region(P, W, values)
+    return P, valid, W, values
+
+
+def _check_region(p: torch.Tensor, w: torch.Tensor | None, values: torch.Tensor | None) -> None:
+    """Finite points, finite weights >= 0, values in [0, 1] (each when given): one host sync when all hold."""
+    flags = [torch.isfinite(p).all()]
+    if w is not None:
+        flags += [torch.isfinite(w).all(), (w >= 0).all()]
+    if values is not None:
+        flags += [torch.isfinite(values).all(), ((values >= 0) & (values <= 1)).all()]
+    if bool(torch.stack(flags).all()):
+        return
+    check_finite("points", p)
+    if w is not None:
+        check_finite("weights", w)
+        if bool((w < 0).any()):
+            raise ShapeError(f"weights: expected non-negative values, got minimum {float(w.min())}")
     if values is not None:
         check_finite("values", values)
-        if bool((values < 0).any() or (values > 1).any()):
-            raise ShapeError(f"values: expected values in [0, 1], got range [{float(values.min())}, "
-                             f"{float(values.max())}]")
-    return P, valid, W, values
+        raise ShapeError(f"values: expected values in [0, 1], got range [{float(values.min())}, "
+                         f"{float(values.max())}]")
 
 
 def _nearest_kernel(A, D, w, v, table, hi, strides):

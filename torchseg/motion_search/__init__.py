@@ -30,21 +30,23 @@ therefore refines 1-2 point motions last against hulls carved from the silhouett
 ``config.subvoxel_factor`` times finer, in a box around the segment only (the presets at
 1 cm: 0.5-1.5 degrees at worst -> 0.14-0.77).
 
-Layout, one concept per file; each file imports only the ones above it (one-way)::
+Layout, one concept per file; a file imports only files above it (one way), and the
+package only modules below it in the house (``scoring``, ``hull``, ``motion``, ``grid``)::
 
-    config.py    MotionSearchConfig                          <- scoring, errors
-    grids.py     candidate sets: signed ranges, balls, cubes,  <- errors
+    file         concept                                          imports (package | house)
+    config.py    MotionSearchConfig                               - | errors, scoring
+    grids.py     candidate sets: signed ranges, balls, cubes,     - | errors
                  the SO(3) grid (so3_grid)
-    points.py    the points alone: present rows, robust_kabsch, <- motion, scoring
+    points.py    the points alone: present rows, robust_kabsch,   - | errors, motion, scoring
                  region_near_points
-    scorer.py    _Scorer: band and shell, blurred hulls,       <- config, scoring, grid, motion
-                 coarse / fine scores, input checks
-    stencils.py  distinct starts, rotation and 6-D stencils     <- config, scorer
-    solvers.py   search_axis / search_point / search_free,      <- config, grids, points, scorer, stencils
+    scorer.py    _Scorer: band and empty shell, blurred hulls,    config | errors, grid, motion, scoring
+                 coarse and fine scores, checks of the inputs
+    stencils.py  distinct starts; rotation and 6-D stencils       config, scorer | motion
+    solvers.py   search_axis, search_point, search_free,          config, grids, points, scorer, stencils | motion
                  the >= 3 point solver
-    dispatch.py  estimate_motion, refine_motion, score_motion   <- config, points, scorer, solvers, stencils
-    subvoxel.py  refine_subvoxel on finer carved hulls          <- config, dispatch, points, scorer, hull
-    tracking.py  track_motions over a sequence                  <- config, dispatch, subvoxel, scoring
+    dispatch.py  estimate_motion, refine_motion, score_motion     config, points, scorer, solvers, stencils | grid
+    subvoxel.py  refine_subvoxel on hulls carved finer            config, dispatch, points, scorer | hull, grid
+    tracking.py  track_motions over a sequence                    config, dispatch, subvoxel | hull, scoring
 
 Every name the single module ``motion_search.py`` held is importable from here.
 """

@@ -18,7 +18,6 @@ from ..motion import RigidMotion, axis_angle_to_matrix
 from .config import MotionSearchConfig
 from .scorer import _pick, _Scorer
 
-
 #: moves queued between two tests "did the centre win", by device type (others: ``_DEVICE_MOVES_PER_SYNC``)
 _MOVES_PER_SYNC = {"cpu": 1}
 _DEVICE_MOVES_PER_SYNC = 2

@@ -20,6 +20,7 @@ from .errors import ConfigError, check_number, plain
 from .exports.physics import ExportConfig
 from .hull import HullConfig
 from .kinematics import KinematicsConfig
+from .motion_check import MotionCheckConfig
 from .motion_search import MotionSearchConfig
 from .segmentation import SegmentationConfig
 from .triangulation import TriangulationConfig
@@ -66,6 +67,7 @@ class Config:
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
     motion: MotionSearchConfig = field(default_factory=MotionSearchConfig)
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
+    motion_check: MotionCheckConfig = field(default_factory=MotionCheckConfig)
     kinematics: KinematicsConfig = field(default_factory=KinematicsConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     export: ExportConfig = field(default_factory=ExportConfig)

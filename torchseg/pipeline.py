@@ -6,7 +6,9 @@
    each segment's rigid motion (``motion_search``), the reference volume segmented by
    the voxels that move consistently with each segment (``segmentation``); after the
    last frame, the motions are refined against each segment's final own voxels,
-4. joints and the kinematic tree (``kinematics``).
+4. every motion checked against the hulls, the points and its neighbouring frames: a per-frame
+   confidence, and a motion the evidence cannot support flagged and replaced (``motion_check``),
+5. joints and the kinematic tree (``kinematics``).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from . import clustering, hull, kinematics, segmentation, triangulation
+from . import clustering, hull, kinematics, motion_check, segmentation, triangulation
 from .clustering import PointClusters
 from .config import Config
 from .errors import SceneError, ShapeError, TorchsegWarning
@@ -116,6 +118,11 @@ def _run(scene: Scene, config: Config | None, progress: Progress | None) -> RunR
                              f"frames ({len(scene.point_ids)} points in the scene), and no part of the hull is "
                              "left over to be a segment without points")
         seg = segmentation.relabel(segmentation.finish(state, F, config.segmentation))
+
+    if config.motion_check.enabled:
+        with _timed(timings, "motion_check"):  # every motion against the evidence; flagged ones replaced, with a warning
+            seg, _ = motion_check.check_motions(seg, hulls, grid, tracks, ref, config.motion_check)
+        progress("motion check", 1, 1)
 
     with _timed(timings, "kinematics"):
         kin = kinematics.fit_kinematics(seg.resolved, grid, seg.motions, seg.segment_ids, config=config.kinematics)

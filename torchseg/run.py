@@ -218,6 +218,14 @@ def _print_summary(numbers: dict, result, accuracy, out: Path, seconds: float) -
         lines.append(f"  {sid:>3} {kin.names[s]:<18} {len(seg.segment_points[s]):>6} {seg.voxel_counts()[s]:>7}  "
                      f"{list(seg.skipped[s]) or '-'}")
     lines.append(f"  ambiguous {seg.ambiguous_voxels} voxels, unassigned {seg.unassigned_voxels}")
+    if seg.flagged is not None:
+        from .outputs.run_folder import flagged_frames
+
+        flagged = flagged_frames(result)
+        where = "; ".join(f"segment {sid}: frames {frames}" for sid, frames in flagged.items())
+        lines.append(f"  motion check: {numbers['flagged motions']} motions flagged, {numbers['replaced motions']} "
+                     f"replaced" + (f" ({where})" if where else "")
+                     + f"; lowest confidence {float(seg.motion_confidence.min()):.2f}")
     for j in kin.joints:
         lines.append(f"  joint {j.parent}->{j.child}: {j.type:<12} centre "
                      f"({', '.join(f'{v:+.3f}' for v in j.center)}) residual {j.residual_mm:.1f} mm")

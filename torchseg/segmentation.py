@@ -202,6 +202,12 @@ class Segmentation:
     """(S, F): the overlap score of each motion against its frame's hull (1 at the reference)"""
     skipped: tuple[tuple[int, ...], ...]
     """(S,) frames whose motion was rejected by the segment's own voxels"""
+    motion_confidence: torch.Tensor | None = None
+    """(S, F) float32 in [0, 1]: how well the evidence supports each motion (``motion_check``); None: not checked"""
+    flagged: torch.Tensor | None = None
+    """(S, F) bool: motions the evidence could not support (``motion_check``); None: not checked"""
+    replaced: torch.Tensor | None = None
+    """(S, F) bool: flagged motions replaced by a better supported estimate (``motion_check``)"""
 
     @property
     def ambiguous_voxels(self) -> int:

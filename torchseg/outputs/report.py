@@ -54,6 +54,10 @@ def write_report(
     centroids: torch.Tensor | None = None,
     config: ReportConfig | None = None,
     warnings: Sequence[str] = (),
+    confidence: torch.Tensor | None = None,
+    flagged: torch.Tensor | None = None,
+    replaced: torch.Tensor | None = None,
+    frame_numbers: Sequence[int] | None = None,
 ) -> Path:
     """Write the run's report.html at ``path`` (one self-contained page); returns ``path``.
 
@@ -65,11 +69,18 @@ def write_report(
     joints.json content; accuracy: optional ground-truth scores {name: number or dict};
     names: {segment id: name}; centroids: (S, 3) segment centroids at the reference frame,
     which the translation plot follows (else the world origin is followed); warnings: the
-    faults the run met and worked around (``RunResult.warnings``), listed under the summary.
+    faults the run met and worked around (``RunResult.warnings``), listed under the summary;
+    confidence (S, F) in [0, 1], flagged (S, F) bool and replaced (S, F) bool: the motion check's
+    verdict on every motion (``motion_check``), plotted per frame with the flagged frames listed;
+    frame_numbers (F,): the capture's number of each frame (default 0..F-1).
     """
     config = config or ReportConfig()
     ids = [int(v) for v in (segment_ids.tolist() if isinstance(segment_ids, torch.Tensor) else segment_ids)]
     check_shape("motions", motions.t, (len(ids), None, 3))
+    F = motions.t.shape[1]
+    for name, value in (("confidence", confidence), ("flagged", flagged), ("replaced", replaced)):
+        if value is not None:
+            check_shape(name, value, (len(ids), F))
     if centroids is not None:
         check_shape("centroids", centroids, (len(ids), 3))
     for i, row in enumerate(history):
@@ -91,6 +102,7 @@ def write_report(
                  "Rigid motion of each segment from the reference frame to every frame: rotation angle, "
                  "and the distance moved by " + ("the segment's centroid." if centroids is not None
                                                   else "the world origin under the segment's motion.")),
+        _confidence_section(confidence, flagged, replaced, ids, names, frame_numbers, w, h),
         _joints_section(joints, names),
         _section("Time per stage", _timings_table(timings)),
     ]
@@ -344,6 +356,36 @@ def _motion_plots(motions: RigidMotion, ids, names, centroids, w, h) -> str:
         width=w, height=h, x_ticks=ticks) + svg_line_plot(
         trans, title=f"{what[0].upper()}{what[1:]} from the reference frame", x_label="frame", y_label="mm",
         width=w, height=h, x_ticks=ticks) + "</div>"
+
+
+def _confidence_section(confidence, flagged, replaced, ids, names, frame_numbers, w, h) -> str:
+    if confidence is None or not ids:
+        return ""
+    F = confidence.shape[1]
+    number = list(frame_numbers) if frame_numbers is not None else list(range(F))
+    frames = list(range(F))
+    ticks = None if F > 15 else [(f, str(number[f])) for f in frames]
+    series = [{"name": _segment_name(v, names), "x": frames, "y": confidence[s].double().tolist(),
+               "colour": segment_colour(v)} for s, v in enumerate(ids)]
+    plot = '<div class="plots">' + svg_line_plot(series, title="Confidence of each motion", x_label="frame",
+                                                 y_label="confidence", width=w, height=h, x_ticks=ticks) + "</div>"
+    rows = []
+    if flagged is not None:
+        for s, v in enumerate(ids):
+            for f in flagged[s].nonzero()[:, 0].tolist():
+                done = "replaced" if replaced is not None and bool(replaced[s, f]) else "kept (no better estimate)"
+                rows.append(f"<tr><td>{_swatch(v)}{_e(_segment_name(v, names))}</td><td>{number[f]}</td>"
+                            f"<td>{float(confidence[s, f]):.2f}</td><td>{done}</td></tr>")
+    if rows:
+        table = ('<table class="numbers"><tr><th>segment</th><th>frame</th><th>confidence</th><th>motion</th></tr>'
+                 + "".join(rows) + "</table>")
+    else:
+        table = '<p class="empty">No motion was flagged.</p>'
+    return _section("Motion confidence", plot + table,
+                    "How well the hulls, the tracked points and the neighbouring frames support each segment's "
+                    "motion in each frame (1: as well as the segment's other frames). A flagged motion is replaced "
+                    "by the best supported of the interpolation between its unflagged neighbours, their motions and "
+                    "the original; the confidence shown is the one of the motion kept.")
 
 
 def _joints_section(joints, names) -> str:

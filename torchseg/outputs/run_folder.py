@@ -62,13 +62,31 @@ def segments_json(result) -> dict:
     segments = []
     for s, sid in enumerate(seg.segment_ids):
         motion = [{"frame": number[f], "R": seg.motions.R[s, f].tolist(), "t": seg.motions.t[s, f].tolist(),
-                   "score": round(float(seg.scores[s, f]), 4)} for f in range(scene.frames)]
+                   "score": round(float(seg.scores[s, f]), 4), **_checked(seg, s, f)} for f in range(scene.frames)]
         segments.append({"id": sid, "name": names[s], "points": [scene.point_ids[i] for i in seg.segment_points[s]],
                          "voxels": counts[s], "skipped_frames": [number[f] for f in seg.skipped[s]],
                          "motion": motion})
     return {"reference_frame": number[scene.reference_frame], "frames": number, "segments": segments,
             "unassigned_voxels": seg.unassigned_voxels, "ambiguous_voxels": seg.ambiguous_voxels,
             "warnings": list(result.warnings)}
+
+
+def _checked(seg, s: int, f: int) -> dict:
+    """The motion check's verdict on segment s's motion in frame f (none when the check was off)."""
+    if seg.motion_confidence is None:
+        return {}
+    return {"confidence": round(float(seg.motion_confidence[s, f]), 4), "flagged": bool(seg.flagged[s, f]),
+            "replaced": bool(seg.replaced[s, f])}
+
+
+def flagged_frames(result) -> dict[int, list[int]]:
+    """Segment id -> the frame numbers whose motion the check flagged (segments with none left out)."""
+    seg = result.segmentation
+    if seg.flagged is None:
+        return {}
+    number = _frame_numbers(result.scene)
+    out = {sid: [number[f] for f in seg.flagged[s].nonzero()[:, 0].tolist()] for s, sid in enumerate(seg.segment_ids)}
+    return {sid: frames for sid, frames in out.items() if frames}
 
 
 def _frame_numbers(scene) -> list[int]:
@@ -148,7 +166,8 @@ def _write_all(result, root: Path, accuracy, progress) -> None:
         write_report(root / "report.html", summary=summary(result), history=list(result.history), motions=motions,
                      segment_ids=seg.segment_ids, timings=result.timings, images=images, joints=joints,
                      accuracy=table, names=names, centroids=result.kinematics.centroids.float(),
-                     warnings=result.warnings)
+                     warnings=result.warnings, confidence=seg.motion_confidence, flagged=seg.flagged,
+                     replaced=seg.replaced, frame_numbers=_frame_numbers(result.scene))
         progress("report")
 
 
@@ -163,6 +182,8 @@ def summary(result) -> dict:
         "segments": len(seg.segment_ids), "ambiguous voxels": seg.ambiguous_voxels,
         "unassigned voxels": seg.unassigned_voxels, "seconds": round(sum(result.timings.values()), 2),
         "warnings": len(result.warnings),
+        "flagged motions": "not checked" if seg.flagged is None else int(seg.flagged.sum()),
+        "replaced motions": "not checked" if seg.replaced is None else int(seg.replaced.sum()),
     }
 
 

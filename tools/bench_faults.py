@@ -7,9 +7,12 @@ Each fault is applied alone to the scene in memory (a missing silhouette file as
 gives it: an all-False mask marked absent) and the pipeline runs on it. Printed per scene and
 fault: the resolved mean IoU (``evaluate.score_run``) and its change against the clean run of
 the same scene in the same process, the largest motion error over segments and frames, how
-many (segment, frame) motions are more than 5 degrees off, the run's warnings, and the seconds
-(a ratio against the clean run). A fault the run refuses prints the error's one line, as the
-command line would with exit code 2.
+many (true segment, frame) motions are more than 5 degrees off before the motion check
+(``motion_check``) and after it, how many of those left are not flagged (the target: none),
+how many motions the check flagged, the run's warnings, and the seconds (a ratio against the
+clean run). The pipeline runs with the check off and the check is then applied to its result
+as ``pipeline.run`` would (same config), so that one run gives both sides. A fault the run
+refuses prints the error's one line, as the command line would with exit code 2.
 """
 
 from __future__ import annotations
@@ -23,10 +26,10 @@ import warnings
 import torch
 import torch.nn.functional as F
 
-from torchseg import pipeline
+from torchseg import motion_check, pipeline
 from torchseg.config import load
 from torchseg.errors import TorchsegError
-from torchseg.evaluate import score_run, truth_partition
+from torchseg.evaluate import mask_iou, score_run, truth_partition
 from torchseg.motion import axis_angle_to_matrix, motion_error
 from torchseg.synthetic import make_scene
 
@@ -133,37 +136,58 @@ FAULTS = {
 }
 
 
-def _wrong_motions(result, truth) -> int:
-    """(segment, frame) motions more than WRONG_DEG off, each true segment against the run's best match."""
+def _wrong_motions(result, truth, part) -> tuple[int, int]:
+    """(true segment, frame) motions more than WRONG_DEG off, each true segment against the run's segment that
+    matches it best (resolved IoU, as ``evaluate.motion_errors``); and how many of them are not flagged."""
     seg, grid = result.segmentation, result.grid
-    part = truth_partition(truth.labels(grid), result.hulls[result.scene.reference_frame].cpu())
-    wrong = 0
+    resolved = seg.resolved.cpu()
+    wrong = unflagged = 0
     for s in range(1, len(truth.segment_names) + 1):
         own = part == s
-        if not bool(own.any()):
+        if not bool(own.any()) or not seg.segment_ids:
             continue
-        overlap = [int((own & (seg.resolved.cpu() == sid)).sum()) for sid in seg.segment_ids]
-        k = max(range(len(overlap)), key=overlap.__getitem__)
+        k = max(range(len(seg.segment_ids)), key=lambda j: mask_iou(resolved == seg.segment_ids[j], own))
         centre = grid.index_to_world(own.nonzero().double()).mean(0)
         true = truth.motions[s - 1].to(dtype=torch.float64)
         rot, _ = motion_error(seg.motions[k].to("cpu", torch.float64), true, centre)
-        wrong += int((rot > math.radians(WRONG_DEG)).sum())
-    return wrong
+        bad = rot > math.radians(WRONG_DEG)
+        wrong += int(bad.sum())
+        if seg.flagged is not None:
+            bad &= ~seg.flagged[k].cpu()
+        unflagged += int(bad.sum())
+    return wrong, unflagged
 
 
 def _run(scene, config, truth):
     t0 = time.perf_counter()
+    unchecked = dataclasses.replace(config, motion_check=dataclasses.replace(config.motion_check, enabled=False))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # they are in result.warnings
         try:
-            result = pipeline.run(scene, config)
+            result = pipeline.run(scene, unchecked)
         except TorchsegError as e:
             return None, f"exit 2: {e}", time.perf_counter() - t0
+        checked = result
+        if config.motion_check.enabled:
+            seg, _ = motion_check.check_motions(result.segmentation, result.hulls, result.grid, result.tracks,
+                                                result.scene.reference_frame, config.motion_check)
+            checked = dataclasses.replace(result, segmentation=seg)
     seconds = time.perf_counter() - t0
-    acc = score_run(result, truth)
-    acc["wrong"] = _wrong_motions(result, truth)
-    acc["warnings"] = len(result.warnings)
+    acc = score_run(checked, truth)
+    part = truth_partition(truth.labels(result.grid), result.hulls[result.scene.reference_frame].cpu())
+    acc["wrong_before"], _ = _wrong_motions(result, truth, part)
+    acc["wrong"], acc["unflagged"] = _wrong_motions(checked, truth, part)
+    flagged = checked.segmentation.flagged
+    acc["flagged"] = int(flagged.sum()) if flagged is not None else 0
+    acc["warnings"] = len(result.warnings) + int(flagged.any(-1).sum() if flagged is not None else 0)
     return acc, None, seconds
+
+
+def _counts(acc) -> str:
+    """max rotation error (after the check), motions > WRONG_DEG off before and after it, of those unflagged,
+    motions flagged, warnings."""
+    return (f"{acc['max_rotation_deg']:8.2f} {acc['wrong_before']:7d} {acc['wrong']:7d} {acc['unflagged']:6d} "
+            f"{acc['flagged']:7d} {acc['warnings']:8d}")
 
 
 def main() -> None:
@@ -177,8 +201,8 @@ def main() -> None:
     a = p.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, size {a.size}, seed {a.seed}; "
           f"faults hit camera {CAMERA} in frames {list(HIT_FRAMES)} (a stretch: {STRETCH.start}-{STRETCH.stop - 1})")
-    header = (f"{'scene':<9} {'fault':<25} {'mean IoU':>8} {'change':>7} {'max rot':>8} {f'>{WRONG_DEG:g} deg':>7} "
-              f"{'warnings':>8} {'time':>6}")
+    header = (f"{'scene':<9} {'fault':<25} {'mean IoU':>8} {'change':>7} {'max rot':>8} "
+              f"{f'>{WRONG_DEG:g} deg':>7} {'checked':>7} {'unflag':>6} {'flagged':>7} {'warnings':>8} {'time':>6}")
     print(header)
     print("-" * len(header))
     warm = make_scene("arm", "small")  # first calls pay for imports and kernel set-up: not timed
@@ -190,8 +214,7 @@ def main() -> None:
         if clean is None:
             print(f"{name:<9} {'clean':<25} {error}")
             continue
-        print(f"{name:<9} {'clean':<25} {clean['mean_iou']:8.3f} {'':>7} {clean['max_rotation_deg']:8.2f} "
-              f"{clean['wrong']:7d} {clean['warnings']:8d} {clean_s:5.1f}s")
+        print(f"{name:<9} {'clean':<25} {clean['mean_iou']:8.3f} {'':>7} {_counts(clean)} {clean_s:5.1f}s")
         for fault in a.faults:
             g = torch.Generator().manual_seed(a.seed)
             acc, error, seconds = _run(FAULTS[fault](syn.scene, g, syn.truth), config, syn.truth)
@@ -199,7 +222,7 @@ def main() -> None:
                 print(f"{name:<9} {fault:<25} {error[:160]}")
                 continue
             print(f"{name:<9} {fault:<25} {acc['mean_iou']:8.3f} {acc['mean_iou'] - clean['mean_iou']:+7.3f} "
-                  f"{acc['max_rotation_deg']:8.2f} {acc['wrong']:7d} {acc['warnings']:8d} {seconds / clean_s:5.1f}x")
+                  f"{_counts(acc)} {seconds / clean_s:5.1f}x")
 
 
 if __name__ == "__main__":

@@ -120,7 +120,7 @@ def _run(scene: Scene, config: Config | None, progress: Progress | None) -> RunR
         seg = segmentation.relabel(segmentation.finish(state, F, config.segmentation))
 
     if config.motion_check.enabled:
-        with _timed(timings, "motion_check"):  # every motion against the evidence; flagged ones replaced, with a warning
+        with _timed(timings, "motion_check"):  # flagged motions are replaced, each said in a warning
             seg, _ = motion_check.check_motions(seg, hulls, grid, tracks, ref, config.motion_check)
         progress("motion check", 1, 1)
 

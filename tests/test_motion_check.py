@@ -1,0 +1,192 @@
+"""The per-frame motion check: confidence, flags and replacements against the generator's ground truth."""
+
+import dataclasses
+import json
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation, Slerp
+
+from torchseg import motion_check, pipeline
+from torchseg.config import load
+from torchseg.errors import ConfigError, TorchsegWarning
+from torchseg.evaluate import motion_errors, truth_partition
+from torchseg.motion import RigidMotion, axis_angle_to_matrix
+from torchseg.motion_check import MotionCheckConfig, check_motions
+from torchseg.outputs.run_folder import segments_json, summary, write_run
+from torchseg.synthetic import generator, make_scene, presets
+
+#: the frame the corruptions hit (mid-sequence) and the last frame (only one side to predict from)
+MID, LAST = 5, 10
+
+
+def _run(preset):
+    syn = make_scene(preset, "small")
+    config = load(None, [f"hull.voxel_size={syn.voxel_size}"])
+    result = pipeline.run(syn.scene, config)
+    part = truth_partition(syn.truth.labels(result.grid), result.hulls[result.scene.reference_frame].cpu())
+    return syn, result, part
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return _run("arm")
+
+
+def _check(result, seg):
+    return check_motions(seg, result.hulls, result.grid, result.tracks, result.scene.reference_frame,
+                         result.config.motion_check)
+
+
+def _centroid(result, s):
+    sid = result.segmentation.segment_ids[s]
+    return result.grid.index_to_world((result.segmentation.resolved == sid).nonzero().double()).mean(0)
+
+
+def _corrupt(result, s, f, kind) -> RigidMotion:
+    """segment s's motion in frame f made wrong by hand, about the segment's centroid."""
+    m = result.segmentation.motions
+    R, t = m.R.clone().double(), m.t.clone().double()
+    c = _centroid(result, s)
+    moved_c = R[s, f] @ c + t[s, f]
+    if kind == "translation 10 cm":
+        t[s, f] += torch.tensor([0.0, 0.1, 0.0], dtype=torch.float64)
+        return RigidMotion(R, t).to(dtype=m.dtype)
+    if kind == "rotation 90 deg":
+        turn = torch.tensor([0.0, 0.0, math.pi / 2], dtype=torch.float64)
+    else:  # a flip about the limb's own long axis (x in the reference): the hull hardly tells it apart
+        turn = R[s, f] @ torch.tensor([math.pi, 0.0, 0.0], dtype=torch.float64)
+    R[s, f] = axis_angle_to_matrix(turn) @ R[s, f]
+    t[s, f] = moved_c - R[s, f] @ c
+    return RigidMotion(R, t).to(dtype=m.dtype)
+
+
+def test_clean_run_has_no_flag_and_full_confidence(arm):
+    syn, result, _ = arm
+    seg = result.segmentation
+    S, F = seg.motions.batch_shape
+    assert seg.motion_confidence.shape == (S, F) and seg.flagged.shape == (S, F)
+    assert not bool(seg.flagged.any()) and not bool(seg.replaced.any())
+    # measured 0.99 at worst on the small arm (the forearm's last frame)
+    assert float(seg.motion_confidence.min()) > 0.9 and float(seg.motion_confidence.max()) <= 1.0
+    assert torch.equal(seg.motion_confidence[:, result.scene.reference_frame], torch.ones(S))
+    assert not [w for w in result.warnings if "not supported by the evidence" in w]
+    assert "motion_check" in result.timings
+
+
+@pytest.mark.parametrize("kind", ["rotation 90 deg", "translation 10 cm", "flip about the limb's axis"])
+@pytest.mark.parametrize("frame", [MID, LAST])
+@pytest.mark.parametrize("s", [0, 1])
+def test_a_corrupted_motion_is_flagged_and_replaced_near_the_truth(arm, s, frame, kind):
+    syn, result, part = arm
+    bad = dataclasses.replace(result.segmentation, motions=_corrupt(result, s, frame, kind))
+    rot, trans = motion_errors(dataclasses.replace(result, segmentation=bad), syn.truth, part)
+    assert float(rot.max()) > 80 or float(trans.max()) > 80  # the corruption is real (degrees, mm)
+    with pytest.warns(TorchsegWarning, match=rf"segment {bad.segment_ids[s]}: .* {frame} \(0\.\d\d, replaced\)"):
+        checked, evidence = _check(result, bad)
+    expected = torch.zeros_like(checked.flagged)
+    expected[s, frame] = True
+    assert torch.equal(checked.flagged, expected) and torch.equal(checked.replaced, expected)
+    assert float(evidence.confidence[s, frame]) < result.config.motion_check.threshold
+    rot, trans = motion_errors(dataclasses.replace(result, segmentation=checked), syn.truth, part)
+    # measured: 0.09 deg and 1 mm at worst (the arm moves smoothly; the last frame is extrapolated)
+    assert float(rot.max()) < 2.0 and float(trans.max()) < 10.0
+    assert float(checked.motion_confidence[s, frame]) > 0.9  # of the motion it now holds
+
+
+def _spiked(F=7):
+    """The arm with the elbow 70 degrees out of its smooth bend in frame 4 and back in frame 5."""
+    spec = presets.arm(F)
+    poses = spec.joint_poses.copy()
+    poses[4, 1] = presets._hinge((0, 0, 1), np.deg2rad(95 * 4 / (F - 1) + 70))
+    return dataclasses.replace(spec, joint_poses=poses)
+
+
+def test_a_true_fast_motion_that_the_evidence_supports_is_not_flagged(monkeypatch):
+    monkeypatch.setitem(generator.PRESETS, "spiked", _spiked)
+    monkeypatch.setattr(generator, "SCENES", (*generator.SCENES, "spiked"))
+    syn, result, part = _run("spiked")
+    seg = result.segmentation
+    rot, _ = motion_errors(result, syn.truth, part)
+    assert float(rot.max()) < 1.0  # the pipeline followed the spike
+    assert not bool(seg.flagged.any()), seg.motion_confidence
+    assert float(seg.motion_confidence.min()) > 0.8  # measured 0.95
+    # the neighbouring frames alone would have flagged it: the hull and the points carried it
+    _, evidence = _check(result, seg)
+    config = result.config.motion_check
+    z_flag = config.spread * math.sqrt(2 * math.log(1 / config.threshold))
+    assert float(evidence.time_z[1, 4]) > z_flag  # measured 4.1 against 3.5
+
+
+def test_the_line_through_two_frames_is_slerp_and_lerp_of_the_centroid():
+    rng = np.random.default_rng(3)
+    S, F = 2, 6
+    rotations = Rotation.from_rotvec(rng.normal(size=(S * F, 3)))
+    R = torch.from_numpy(rotations.as_matrix()).reshape(S, F, 3, 3)
+    t = torch.from_numpy(rng.normal(size=(S, F, 3)))
+    motions = RigidMotion(R, t)
+    centre = torch.from_numpy(rng.normal(size=(S, 3)))
+    a = torch.tensor([[0] * F, [1] * F])
+    b = torch.tensor([[4] * F, [3] * F])
+    w = torch.tensor([0.25, 0.5, 0.75, 1.5, -0.5, 0.0], dtype=torch.float64).expand(S, F)
+    line = motion_check._line(motions, centre, a, b, w)
+    for s in range(S):
+        ends = Rotation.from_matrix(np.stack([R[s, a[s, 0]].numpy(), R[s, b[s, 0]].numpy()]))
+        for f in range(F):
+            wf = float(w[s, f])
+            if 0 <= wf <= 1:  # scipy's Slerp interpolates only
+                expected = Slerp([0.0, 1.0], ends)([wf]).as_matrix()[0]
+                np.testing.assert_allclose(line.R[s, f].numpy(), expected, atol=1e-9)
+            ca = (R[s, a[s, 0]] @ centre[s] + t[s, a[s, 0]]).numpy()
+            cb = (R[s, b[s, 0]] @ centre[s] + t[s, b[s, 0]]).numpy()
+            moved = (line.R[s, f] @ centre[s] + line.t[s, f]).numpy()
+            np.testing.assert_allclose(moved, ca + wf * (cb - ca), atol=1e-9)
+    # past the ends the rotation goes on at the same rate: w = 1.5 is half a step beyond b
+    step = Rotation.from_matrix(R[0, 4].numpy() @ R[0, 0].numpy().T).as_rotvec()
+    beyond = Rotation.from_rotvec(0.5 * step).as_matrix() @ R[0, 4].numpy()
+    np.testing.assert_allclose(line.R[0, 3].numpy(), beyond, atol=1e-9)
+
+
+def test_the_run_folder_carries_confidence_and_flags(arm, tmp_path):
+    syn, result, _ = arm
+    bad = dataclasses.replace(result.segmentation, motions=_corrupt(result, 1, MID, "rotation 90 deg"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        checked, _ = _check(result, bad)
+    flagged = dataclasses.replace(result, segmentation=checked, warnings=tuple(str(w.message) for w in caught))
+    data = segments_json(flagged)
+    entry = data["segments"][1]["motion"][MID]
+    assert entry["flagged"] is True and entry["replaced"] is True and 0.9 < entry["confidence"] <= 1
+    others = [m for seg in data["segments"] for m in seg["motion"] if m is not entry]
+    assert not any(m["flagged"] for m in others) and min(m["confidence"] for m in others) > 0.9
+    assert {"frame", "R", "t", "score"} <= set(entry)  # FORMAT.md's fields kept
+    assert any(f"segment {checked.segment_ids[1]}:" in w for w in data["warnings"])
+    numbers = summary(flagged)
+    assert numbers["flagged motions"] == 1 and numbers["replaced motions"] == 1
+    off = {f"output.{k}=false" for k in ("meshes", "render", "animation", "overlays", "exports")}
+    config = load(None, [f"hull.voxel_size={syn.voxel_size}", *sorted(off)])
+    out = write_run(dataclasses.replace(flagged, config=config), tmp_path / "run")
+    page = (out / "report.html").read_text()
+    assert "Motion confidence" in page and "Confidence of each motion" in page and "replaced" in page
+    assert json.loads((out / "segments.json").read_text())["segments"][1]["motion"][MID]["flagged"] is True
+
+
+def test_without_the_check_nothing_is_written(arm):
+    _, result, _ = arm
+    seg = dataclasses.replace(result.segmentation, motion_confidence=None, flagged=None, replaced=None)
+    data = segments_json(dataclasses.replace(result, segmentation=seg))
+    assert "confidence" not in data["segments"][0]["motion"][0]
+    assert summary(dataclasses.replace(result, segmentation=seg))["flagged motions"] == "not checked"
+
+
+def test_config_is_checked():
+    with pytest.raises(ConfigError, match="motion_check.threshold"):
+        MotionCheckConfig(threshold=1.5)
+    with pytest.raises(ConfigError, match="motion_check.spread"):
+        load(None, ["motion_check.spread=0"])
+    with pytest.raises(ConfigError, match="motion_check.max_voxels"):
+        MotionCheckConfig(max_voxels=0)
+    assert load(None, ["motion_check.enabled=false"]).motion_check.enabled is False

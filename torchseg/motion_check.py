@@ -90,9 +90,9 @@ class Evidence:
     points_z: torch.Tensor
     """(S, F) robust z of the points' median distance (0 where no point is seen)"""
     time_z: torch.Tensor
-    """(S, F) the deviation from the closest prediction of the neighbouring frames, in typical steps"""
+    """(S, F) the deviation from the closest prediction of the nearest unflagged frames, in typical steps"""
     confidence: torch.Tensor
-    """(S, F) of the original motions, before any replacement"""
+    """(S, F) of the original motions, before any replacement (of a flagged one: when it was flagged)"""
 
 
 def check_motions(seg: Segmentation, hulls: torch.Tensor, grid: VoxelGrid, tracks: Tracks, reference_frame: int,
@@ -102,9 +102,11 @@ def check_motions(seg: Segmentation, hulls: torch.Tensor, grid: VoxelGrid, track
     seg: the segmentation (motions (S, F) frame_f_from_ref, ``resolved`` labels on ``grid``,
     ``segment_points``); hulls (F, X, Y, Z) bool on ``grid``; tracks: points (F, N, 3), NaN
     where unseen. Returns the segmentation with ``motion_confidence`` (S, F) float32 in [0, 1]
-    (of the motion it now holds), ``flagged`` (S, F) bool, ``replaced`` (S, F) bool and the
-    replaced motions, and the evidence of the original motions. Warns (``TorchsegWarning``)
-    once per segment with flagged frames.
+    (of the motion it now holds), ``flagged`` (S, F) bool, ``replaced`` (S, F) bool, the
+    replaced motions and their ``scores`` (the share of the segment's own voxels they keep
+    inside the frame's hull), and the evidence of the original motions (the z's of the last
+    round, with the flagged frames no longer predicting). Warns (``TorchsegWarning``) once per
+    segment with flagged frames, with the frames and the original's confidence.
     """
     config = config or MotionCheckConfig()
     S, F = seg.motions.batch_shape
@@ -135,17 +137,17 @@ def check_motions(seg: Segmentation, hulls: torch.Tensor, grid: VoxelGrid, track
     scales = (vol_stats, pts_stats, rot_scale, trans_scale)
 
     flagged = torch.zeros(S, F, dtype=torch.bool, device=dev)
-    first = None
+    when_flagged = torch.ones(S, F, dtype=torch.float64, device=dev)  # the original's confidence as it was flagged
     while True:  # flags only grow: at most F rounds, one or two in practice
         cand, valid = _candidates(motions, centre, ~flagged, reference_frame)  # (S, F, 6), (S, F, 6)
-        conf, zs = _confidence(ctx, cand, valid, scales, config.spread)
-        first = first if first is not None else (conf[..., ORIGINAL], zs)
-        new = flagged | ((conf[..., ORIGINAL] < config.threshold) & not_ref)
-        if bool((new == flagged).all()):
+        conf, share, zs = _confidence(ctx, cand, valid, scales, config.spread)
+        new = ~flagged & (conf[..., ORIGINAL] < config.threshold) & not_ref
+        if not bool(new.any()):
             break
-        flagged = new
+        when_flagged = torch.where(new, conf[..., ORIGINAL], when_flagged)
+        flagged |= new
+    original = torch.where(flagged, when_flagged, conf[..., ORIGINAL])
 
-    final = motions
     chosen = torch.full((S, F), ORIGINAL, dtype=torch.long, device=dev)
     if config.replace:
         # ties keep the original: a candidate must be strictly better supported
@@ -153,17 +155,25 @@ def check_motions(seg: Segmentation, hulls: torch.Tensor, grid: VoxelGrid, track
         best = score.argmax(-1)
         better = score.gather(-1, best[..., None])[..., 0] > score[..., ORIGINAL]
         chosen = torch.where(flagged & better, best, chosen)
-        idx = chosen[..., None, None]
-        final = RigidMotion(cand.R.gather(2, idx[..., None].expand(S, F, 1, 3, 3))[:, :, 0],
-                            cand.t.gather(2, idx.expand(S, F, 1, 3))[:, :, 0])
-    confidence = conf.gather(-1, chosen[..., None])[..., 0].clamp(0, 1)
+    final = _take_candidate(cand, chosen)
     replaced = chosen != ORIGINAL
-    _warn(seg, flagged, replaced, first[0])
-    out = dataclasses.replace(seg, motions=final.to(seg.motions.device, seg.motions.dtype),
-                              motion_confidence=confidence.float(), flagged=flagged, replaced=replaced)
-    (zv, zp, zt) = first[1]
-    return out, Evidence(zv[..., ORIGINAL].float(), zp[..., ORIGINAL].float(), zt[..., ORIGINAL].float(),
-                         first[0].float())
+    # a replaced motion's score: the share of the segment's own voxels it keeps inside the frame's hull
+    kept = (1 - share.gather(-1, chosen[..., None])[..., 0]).to(seg.scores)
+    scores = torch.where(replaced.to(seg.scores.device), kept.to(seg.scores.device), seg.scores)
+    _warn(seg, flagged, replaced, original)
+    out = dataclasses.replace(seg, motions=final.to(seg.motions.device, seg.motions.dtype), scores=scores,
+                              motion_confidence=conf.gather(-1, chosen[..., None])[..., 0].clamp(0, 1).float(),
+                              flagged=flagged, replaced=replaced)
+    zv, zp, zt = (z[..., ORIGINAL].float() for z in zs)
+    return out, Evidence(zv, zp, zt, original.float())
+
+
+def _take_candidate(cand: RigidMotion, chosen: torch.Tensor) -> RigidMotion:
+    """cand (S, F, K) at slot chosen (S, F) long: (S, F)."""
+    S, F = chosen.shape
+    idx = chosen[..., None, None]
+    return RigidMotion(cand.R.gather(2, idx[..., None].expand(S, F, 1, 3, 3))[:, :, 0],
+                       cand.t.gather(2, idx.expand(S, F, 1, 3))[:, :, 0])
 
 
 # evidence -------------------------------------------------------------------------------
@@ -231,7 +241,8 @@ def _share_out(own: torch.Tensor, own_mask: torch.Tensor, cand: RigidMotion, hul
 
 
 def _confidence(ctx: _Context, cand: RigidMotion, valid: torch.Tensor, scales, spread: float):
-    """(S, F, K) confidence of every candidate, and its (volume, points, time) z."""
+    """(S, F, K) confidence of every candidate, its share of own voxels out of the hull, and its (volume,
+    points, time) z."""
     (vol_med, vol_scale), (pts_med, pts_scale), rot_scale, trans_scale = scales
     share, dist = ctx.evaluate(cand)
     zv = ((share - vol_med[:, None, None]) / vol_scale[:, None, None]).nan_to_num(0.0)
@@ -256,9 +267,12 @@ def _confidence(ctx: _Context, cand: RigidMotion, valid: torch.Tensor, scales, s
 
     time_factor = 1 - (1 - conf(zt)) * conf(b_alt - b)
     confidence = conf(b) * time_factor
+    # the reference frame's motion is the identity by definition: nothing to weigh, nothing to replace it with
     ref = ctx.reference_frame
     confidence[:, ref] = torch.where(torch.arange(cand.batch_shape[2], device=b.device) == ORIGINAL, 1.0, 0.0)
-    return confidence, (zv, zp, zt)
+    for z in (zv, zp, zt):
+        z[:, ref] = 0.0
+    return confidence, share, (zv, zp, zt)
 
 
 def _robust(x: torch.Tensor, frames: torch.Tensor, floor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -91,6 +91,9 @@ def test_a_corrupted_motion_is_flagged_and_replaced_near_the_truth(arm, s, frame
     expected[s, frame] = True
     assert torch.equal(checked.flagged, expected) and torch.equal(checked.replaced, expected)
     assert float(evidence.confidence[s, frame]) < result.config.motion_check.threshold
+    # the replaced motion's score is re-measured (the share of own voxels it keeps inside); the others are kept
+    assert torch.equal(checked.scores[~expected], bad.scores[~expected])
+    assert 0.5 < float(checked.scores[s, frame]) <= 1.0
     rot, trans = motion_errors(dataclasses.replace(result, segmentation=checked), syn.truth, part)
     # measured: 0.09 deg and 1 mm at worst (the arm moves smoothly; the last frame is extrapolated)
     assert float(rot.max()) < 2.0 and float(trans.max()) < 10.0

@@ -20,7 +20,7 @@ With ``c(z) = exp(-max(z, 0)^2 / (2 spread^2))`` and ``b`` the data's z (volume 
 together, ``hypot``), a motion's confidence is ``c(b) * (1 - (1 - c(z_time)) * c(b_alt - b))``:
 a step the neighbours do not predict costs confidence only when the best supported prediction
 ``b_alt`` explains the data about as well (a true fast motion is what the hull and the points
-say it is; a 178° flip of a limb about its own axis is not told apart by them, and is flagged).
+say it is; a limb turned 178° about its one tracked point is hardly told apart by them, and is flagged).
 A motion below ``threshold`` is flagged and, with ``replace``, takes the best supported of:
 the line through the nearest unflagged frames (interpolated between them, or extrapolated
 from two on one side), either nearest unflagged frame's motion, or the original, each scored

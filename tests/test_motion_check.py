@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation, Slerp
 
-from torchseg import motion_check, pipeline
+from torchseg import motion_check, pipeline, run, segmentation
 from torchseg.config import load
 from torchseg.errors import ConfigError, TorchsegWarning
 from torchseg.evaluate import motion_errors, truth_partition
@@ -41,16 +41,11 @@ def _check(result, seg):
                          result.config.motion_check)
 
 
-def _centroid(result, s):
-    sid = result.segmentation.segment_ids[s]
-    return result.grid.index_to_world((result.segmentation.resolved == sid).nonzero().double()).mean(0)
-
-
-def _corrupt(result, s, f, kind) -> RigidMotion:
+def _corrupt(seg, s, f, kind) -> RigidMotion:
     """segment s's motion in frame f made wrong by hand, about the segment's centroid."""
-    m = result.segmentation.motions
+    m = seg.motions
     R, t = m.R.clone().double(), m.t.clone().double()
-    c = _centroid(result, s)
+    c = seg.grid.index_to_world((seg.resolved == seg.segment_ids[s]).nonzero().double()).mean(0)
     moved_c = R[s, f] @ c + t[s, f]
     if kind == "translation 10 cm":
         t[s, f] += torch.tensor([0.0, 0.1, 0.0], dtype=torch.float64)
@@ -82,7 +77,7 @@ def test_clean_run_has_no_flag_and_full_confidence(arm):
 @pytest.mark.parametrize("s", [0, 1])
 def test_a_corrupted_motion_is_flagged_and_replaced_near_the_truth(arm, s, frame, kind):
     syn, result, part = arm
-    bad = dataclasses.replace(result.segmentation, motions=_corrupt(result, s, frame, kind))
+    bad = dataclasses.replace(result.segmentation, motions=_corrupt(result.segmentation, s, frame, kind))
     rot, trans = motion_errors(dataclasses.replace(result, segmentation=bad), syn.truth, part)
     assert float(rot.max()) > 80 or float(trans.max()) > 80  # the corruption is real (degrees, mm)
     with pytest.warns(TorchsegWarning, match=rf"segment {bad.segment_ids[s]}: .* {frame} \(0\.\d\d, replaced\)"):
@@ -155,7 +150,7 @@ def test_the_line_through_two_frames_is_slerp_and_lerp_of_the_centroid():
 
 def test_the_run_folder_carries_confidence_and_flags(arm, tmp_path):
     syn, result, _ = arm
-    bad = dataclasses.replace(result.segmentation, motions=_corrupt(result, 1, MID, "rotation 90 deg"))
+    bad = dataclasses.replace(result.segmentation, motions=_corrupt(result.segmentation, 1, MID, "rotation 90 deg"))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         checked, _ = _check(result, bad)
@@ -175,6 +170,30 @@ def test_the_run_folder_carries_confidence_and_flags(arm, tmp_path):
     page = (out / "report.html").read_text()
     assert "Motion confidence" in page and "Confidence of each motion" in page and "replaced" in page
     assert json.loads((out / "segments.json").read_text())["segments"][1]["motion"][MID]["flagged"] is True
+
+
+def test_the_pipeline_replaces_a_wrong_motion_before_the_joints_and_says_so(monkeypatch, capsys):
+    syn = make_scene("arm", "small")
+    relabel = segmentation.relabel
+
+    def wrong_elbow(seg):  # the segmentation hands on the forearm's frame-5 motion turned 90 degrees
+        seg = relabel(seg)
+        s = int(seg.motions.rotation_angle()[:, -1].argmax())  # the forearm turns the most
+        return dataclasses.replace(seg, motions=_corrupt(seg, s, MID, "rotation 90 deg"))
+
+    monkeypatch.setattr(segmentation, "relabel", wrong_elbow)
+    with pytest.warns(TorchsegWarning, match=rf": {MID} \(0\.\d\d, replaced\)"):  # raised again after the run
+        result = pipeline.run(syn.scene, load(None, [f"hull.voxel_size={syn.voxel_size}"]))
+    seg = result.segmentation
+    assert int(seg.flagged.sum()) == 1 and int(seg.replaced.sum()) == 1
+    assert [w for w in result.warnings if f"{MID} (0." in w and "replaced" in w]
+    part = truth_partition(syn.truth.labels(result.grid), result.hulls[0].cpu())
+    rot, _ = motion_errors(result, syn.truth, part)
+    assert float(rot.max()) < 2.0
+    # the joints are fitted to the motions the check left: still the elbow's hinge
+    assert [j.type for j in result.kinematics.joints] == ["hinge"]
+    run._print_summary(summary(result), result, None, result.scene.name, 1.0)
+    assert "motion check: 1 motions flagged, 1 replaced (segment" in capsys.readouterr().out
 
 
 def test_without_the_check_nothing_is_written(arm):

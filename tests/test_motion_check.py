@@ -4,6 +4,7 @@ import dataclasses
 import json
 import math
 import warnings
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -202,6 +203,18 @@ def test_without_the_check_nothing_is_written(arm):
     data = segments_json(dataclasses.replace(result, segmentation=seg))
     assert "confidence" not in data["segments"][0]["motion"][0]
     assert summary(dataclasses.replace(result, segmentation=seg))["flagged motions"] == "not checked"
+
+
+@pytest.mark.parametrize("frames", [1, 2])
+def test_one_or_two_frames_have_nothing_to_flag(arm, frames):
+    _, result, _ = arm
+    seg = result.segmentation
+    short = dataclasses.replace(seg, motions=seg.motions[:, :frames], scores=seg.scores[:, :frames])
+    tracks = SimpleNamespace(points=result.tracks.points[:frames])  # the check reads the points only
+    checked, evidence = check_motions(short, result.hulls[:frames], result.grid, tracks, 0)
+    assert checked.motion_confidence.shape == (len(seg.segment_ids), frames)
+    assert not bool(checked.flagged.any()) and bool(torch.isfinite(evidence.time_z).all())
+    assert float(checked.motion_confidence.min()) > 0.9
 
 
 def test_config_is_checked():

@@ -132,8 +132,9 @@ def check_motions(seg: Segmentation, hulls: torch.Tensor, grid: VoxelGrid, track
     vol_stats = _robust(out0[..., 0], not_ref, unit)
     pts_stats = _robust(dist0[..., 0], not_ref, torch.full((S,), h, dtype=torch.float64, device=dev))
     step_rot, step_trans = _steps(motions, centre)  # (S, F - 1)
-    rot_scale = torch.maximum(_nanmedian(step_rot), h / radius.clamp_min(h))  # (S,)
-    trans_scale = torch.maximum(_nanmedian(step_trans), torch.full_like(rot_scale, h))
+    # a single frame has no step: the floors stand alone
+    rot_scale = torch.maximum(_nanmedian(step_rot).nan_to_num(0.0), h / radius.clamp_min(h))  # (S,)
+    trans_scale = torch.maximum(_nanmedian(step_trans).nan_to_num(0.0), torch.full_like(rot_scale, h))
     scales = (vol_stats, pts_stats, rot_scale, trans_scale)
 
     flagged = torch.zeros(S, F, dtype=torch.bool, device=dev)

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from torchseg import motion_check, pipeline, run, segmentation
 from torchseg.config import load
-from torchseg.errors import ConfigError, TorchsegWarning
+from torchseg.errors import ConfigError, ShapeError, TorchsegWarning
 from torchseg.evaluate import motion_errors, truth_partition
 from torchseg.motion import RigidMotion, axis_angle_to_matrix
 from torchseg.motion_check import MotionCheckConfig, check_motions
@@ -225,3 +225,11 @@ def test_config_is_checked():
     with pytest.raises(ConfigError, match="motion_check.max_voxels"):
         MotionCheckConfig(max_voxels=0)
     assert load(None, ["motion_check.enabled=false"]).motion_check.enabled is False
+
+
+def test_bad_inputs_are_refused(arm):
+    _, result, _ = arm
+    with pytest.raises(ShapeError, match="hulls"):
+        check_motions(result.segmentation, result.hulls[:3], result.grid, result.tracks, 0)
+    with pytest.raises(ShapeError, match="reference_frame"):
+        check_motions(result.segmentation, result.hulls, result.grid, result.tracks, 11)

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .errors import ConfigError, TorchsegWarning, check_number, check_shape
+from .errors import ConfigError, ShapeError, TorchsegWarning, check_number, check_shape, plain
 from .grid import VoxelGrid
 from .motion import RigidMotion, axis_angle_to_matrix, matrix_to_axis_angle, rotation_angle
 from .segmentation import Segmentation
@@ -72,9 +72,9 @@ class MotionCheckConfig:
     """memory budget (bytes) of the batched evaluation of the candidate motions"""
 
     def __post_init__(self):
-        if not isinstance(self.enabled, bool) or not isinstance(self.replace, bool):
-            raise ConfigError(f"motion_check.enabled, replace: expected true or false, got "
-                              f"{self.enabled!r}, {self.replace!r}")
+        for name in ("enabled", "replace"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"motion_check.{name}: expected true or false, got {plain(getattr(self, name))}")
         check_number("motion_check.threshold", self.threshold, minimum=0, maximum=1)
         check_number("motion_check.spread", self.spread, above=0)
         check_number("motion_check.max_voxels", self.max_voxels, integer=True, minimum=1)
@@ -111,6 +111,9 @@ def check_motions(seg: Segmentation, hulls: torch.Tensor, grid: VoxelGrid, track
     config = config or MotionCheckConfig()
     S, F = seg.motions.batch_shape
     check_shape("hulls", hulls, (F, *grid.shape))
+    check_shape("tracks.points", tracks.points, (F, None, 3))
+    if not 0 <= reference_frame < max(F, 1):
+        raise ShapeError(f"reference_frame: expected 0 <= reference_frame < {F}, got {reference_frame}")
     dev = hulls.device
     if S == 0 or F == 0:
         empty = torch.zeros(S, F, device=dev)

@@ -209,6 +209,49 @@ def test_coarse_to_fine_equals_dense_near_and_behind_cameras():
         assert torch.equal(carve(cams, sil, grid, config), carve_dense(cams, sil, grid, config)), rule
 
 
+@pytest.mark.parametrize("factor", [2, 3])
+@pytest.mark.parametrize("rule", RULES[::2], ids=[RULE_ID.format(**r) for r in RULES[::2]])
+def test_levels_match_per_voxel_reference_with_distortion_and_an_absent_view(rule, factor, reference_scene,
+                                                                             monkeypatch):
+    """Many levels on a small grid (one top cell of 16 or 24 voxels, halved down to the factor): each frame's
+    hull is the per-voxel numpy reference's over the cameras that vote there."""
+    import torchseg.hull as hull
+
+    monkeypatch.setattr(hull, "_TOP_CELLS", 1)
+    cams, grid, sil, votes = reference_scene
+    absent = torch.tensor([[False, False, False], [False, True, False]])  # "narrow" abstains in frame 1
+    config = HullConfig(coarse_factor=factor, **rule)
+    got, refined = _carve_coarse_to_fine(cams, sil, grid, config, absent)
+    want = [reference_rule(*votes[0], len(cams), **rule)]
+    seen, out = reference_votes(cams.select([0, 2]), sil[1, [0, 2]], grid)
+    want.append(reference_rule(seen, out, 2, **rule))
+    np.testing.assert_array_equal(got.numpy(), np.stack(want))
+    assert torch.equal(got, carve_dense(cams, sil, grid, config, absent))
+    assert 0 < refined <= 2 * grid.numel  # voxels of 3-5 px on 64x48 images: few cells settle whole
+
+
+@pytest.mark.parametrize("factor,budget", [(2, 2**28), (3, 2**18), (4, 2**20)])
+@pytest.mark.parametrize("top", [2, 16])
+def test_levels_equal_dense_on_moving_surfaces(factor, budget, top, device, ring_scene, monkeypatch):
+    """Each frame refines its own cells (blobs apart, speckled, one view absent per frame), down several levels,
+    with chunked writes and frame batches: equal to dense carving."""
+    import torchseg.hull as hull
+
+    monkeypatch.setattr(hull, "_TOP_CELLS", top)
+    cams, _ = ring_scene
+    sil = torch.stack([blob_silhouettes(cams, centre=c, radii=(0.1, 0.08, 0.14), seed=i, speckle=p)
+                       for i, (c, p) in enumerate([((-0.1, 0.0, 0.0), 0.0), ((0.1, 0.05, -0.05), 0.005),
+                                                   ((0.0, -0.1, 0.08), 0.0)])]).to(device)
+    absent = torch.zeros(3, 5, dtype=torch.bool, device=device)
+    absent[1, 2] = absent[2, 0] = True
+    grid = VoxelGrid((-0.3, -0.25, -0.28), 0.6 / 37, (37, 29, 26))
+    for rule in (RULES[1], RULES[4], RULES[10]):
+        config = HullConfig(coarse_factor=factor, chunk_bytes=budget, **rule)
+        got, refined = _carve_coarse_to_fine(cams.to(device), sil, grid, config, absent)
+        assert torch.equal(got, carve_dense(cams.to(device), sil, grid, config, absent)), rule
+        assert bool(got.any()) and refined < 0.5 * 3 * grid.numel
+
+
 def test_refinement_grows_with_the_surface():
     cams = ring_cameras(C=6, size=(320, 240), focal=300.0)
     sil = blob_silhouettes(cams, radii=(0.2, 0.2, 0.2), centre=(0, 0, 0), points=100000)

@@ -49,6 +49,11 @@ _HULL_BYTES, _FRACTION_BYTES = 1, 4
 #: Lens curvature margin = this times the summed second differences of the projected
 #: cell corners: the interpolation bound L^2 |g''| / 8 with a safety factor of 2.
 _CURVATURE_SAFETY = 0.25
+#: ``carve``'s top level has at most this many cells along the grid's longest axis; each finer level halves the
+#: cell edge, down to ``coarse_factor``.
+_TOP_CELLS = 16
+#: The 8 corners of a box: whether each takes the last (True) or the first voxel along x, y, z.
+_CORNERS = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=torch.bool)
 
 
 @dataclass(frozen=True)
@@ -239,7 +244,7 @@ def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: Voxel
             sat = _summed_area(sil[frames])
             undecided = torch.zeros(grid.numel, dtype=torch.bool, device=dev)
             for cells_x in _slabs(rig, fine, s, frames, config):
-                index, occupied, empty, _ = _classify_cells(rig, sat, fine, s, cells_x, config, active[frames])
+                index, occupied, empty, _, _ = _classify_cells(rig, sat, fine, s, cells_x, config, active[frames])
                 out[frames, index] = occupied.to(torch.float32)
                 undecided[index] = ~(occupied | empty).all(0)
         flat_sil = sil[frames].reshape(Fb, -1)
@@ -483,7 +488,7 @@ def _kept_box(cams, sil, lo, hi, cells, config, active):
     for frames in _frame_batches(sil, config):
         sat = _summed_area(sil[frames])
         for cells_x in _slabs(rig, search, 1, frames, config):
-            index, _, empty, ahead = _classify_cells(rig, sat, search, 1, cells_x, config, active[frames])
+            index, _, empty, ahead, _ = _classify_cells(rig, sat, search, 1, cells_x, config, active[frames])
             kept[index] |= ~empty.all(0) & ahead
     if not bool(kept.any()):
         return None
@@ -522,23 +527,25 @@ class _Rig:
         count = active.sum(1, keepdim=True)
         return count.clamp_min(self.min_views) if self.empty_mode else torch.full_like(count, self.min_views)
 
-    def project(self, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """World points X (n, 3) -> pixel columns u (C, n), rows v (C, n), depths (C, n).
+    def project(self, X: torch.Tensor, camera: int | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """World points X (n, 3) -> pixel columns u (C, n), rows v (C, n), depths (C, n); (1, n) each in
+        ``camera`` alone.
 
         The arithmetic of ``Cameras.project``, with the rigid transform written out term by
         term instead of a matmul: BLAS rounds a row differently depending on the chunk it
-        sits in, and ``carve`` must reproduce ``carve_dense`` bit for bit.
+        sits in, and ``carve`` must reproduce ``carve_dense`` bit for bit (one camera's rows
+        are those of all cameras: every operation is elementwise).
         """
-        R, t = self.R, self.t
+        one = slice(None) if camera is None else slice(camera, camera + 1)
+        R, t, K = self.R[one], self.t[one], self.K[one]
         x, y, z = (X[:, 0] * R[:, i, 0, None] + X[:, 1] * R[:, i, 1, None] + X[:, 2] * R[:, i, 2, None]
                    + t[:, i, None] for i in range(3))  # (C, n) each
         zs = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
         xn, yn = x / zs, y / zs
-        K = self.K
         u = xn * K[:, 0, 0, None] + K[:, 0, 2, None] + yn * K[:, 0, 1, None]  # skew acts on u only
         v = yn * K[:, 1, 1, None] + K[:, 1, 2, None]
         if self.dist is not None:
-            uv = distort_points(torch.stack([u, v], -1), K, self.dist)  # (C, n, 2)
+            uv = distort_points(torch.stack([u, v], -1), K, self.dist[one])  # (C, n, 2)
             u, v = uv[..., 0], uv[..., 1]
         return u, v, z
 
@@ -565,7 +572,14 @@ def _voxel_occupancy(rig: _Rig, flat_sil: torch.Tensor, grid: VoxelGrid, ijk: to
 
 
 def _carve_coarse_to_fine(cameras, silhouettes, grid, config, absent=None):
-    """``carve``, also returning how many voxels were tested one by one."""
+    """``carve``, also returning how many voxels were tested one by one.
+
+    The top level settles every cell of edge ``top`` (at most ``_TOP_CELLS`` along the longest axis) in every
+    frame at once; each (frame, cell) pair it cannot settle is split into its 8 children of half the edge, and
+    so on down to ``coarse_factor``, whose unsettled cells are carved voxel by voxel in the cameras that could
+    not settle them alone. Pairs rather than cells are refined so that the work follows each frame's own
+    surface, not the union of a moving object's surfaces.
+    """
     if not isinstance(config, HullConfig):
         raise ConfigError(f"config: expected a HullConfig, got {type(config).__name__}")
     if config.coarse_factor == 1:
@@ -573,48 +587,157 @@ def _carve_coarse_to_fine(cameras, silhouettes, grid, config, absent=None):
     rig, sil, single = _prepare(cameras, silhouettes, grid, config)
     active = _active(absent, sil)
     f = config.coarse_factor
+    top = f
+    while -(-max(grid.shape) // top) > _TOP_CELLS:
+        top *= 2
     dev = sil.device
     F = sil.shape[0]
-    X, Y, Z = grid.shape
-    cshape = tuple(-(-s // f) for s in grid.shape)
-    n_cells = cshape[0] * cshape[1] * cshape[2]
-    out = torch.zeros(F, X, Y, Z, dtype=torch.bool, device=dev)
+    out = torch.zeros(F * grid.numel, dtype=torch.bool, device=dev)
+    size = torch.tensor(grid.shape, device=dev)
+    children = _unravel(torch.arange(8, device=dev), (2, 2, 2))  # (8, 3) a cell's children
+    tshape = tuple(-(-s // top) for s in grid.shape)
     refined = 0
-    offsets = _unravel(torch.arange(f**3, device=dev), (f, f, f))  # (f^3, 3) voxels of a cell
     for frames in _frame_batches(sil, config):
-        Fb = frames.stop - frames.start
         sat = _summed_area(sil[frames])
-        full = torch.zeros(Fb, n_cells, dtype=torch.bool, device=dev)
-        undecided = torch.zeros(n_cells, dtype=torch.bool, device=dev)
-        for cells_x in _slabs(rig, grid, f, frames, config):
-            index, occupied, empty, _ = _classify_cells(rig, sat, grid, f, cells_x, config, active[frames])
-            full[:, index] = occupied
-            undecided[index] = ~(occupied | empty).all(0)
-        fine = full.reshape(Fb, *cshape)
-        for axis in (1, 2, 3):
-            fine = fine.repeat_interleave(f, dim=axis)
-        out[frames] = fine[:, :X, :Y, :Z]
-
-        flat_out = out.view(F, -1)
-        flat_sil = sil[frames].reshape(Fb, -1)
-        todo = _unravel(undecided.nonzero()[:, 0], cshape)  # (M, 3) coarse indices
-        step = max(1, _voxels_per_chunk(config, rig.C, Fb, rig.dtype) // f**3)
-        for start in range(0, len(todo), step):
-            ijk = (todo[start:start + step, None, :] * f + offsets).reshape(-1, 3)  # (m f^3, 3)
-            ijk = ijk[(ijk < torch.tensor(grid.shape, device=dev)).all(-1)]
-            flat = (ijk[:, 0] * Y + ijk[:, 1]) * Z + ijk[:, 2]
-            flat_out[frames, flat] = _voxel_occupancy(rig, flat_sil, grid, ijk, active[frames])
-            refined += len(ijk)
+        act = active[frames]
+        need = rig.needed(act)[:, 0]  # (Fb,)
+        settled = [_classify_cells(rig, sat, grid, top, cells_x, config, act)
+                   for cells_x in _slabs(rig, grid, top, frames, config)]
+        index = torch.cat([s[0] for s in settled])  # (n,) flat top cells
+        occupied = torch.cat([s[1] for s in settled], 1)  # (Fb, n)
+        undecided = ~(occupied | torch.cat([s[2] for s in settled], 1))
+        curvature = torch.cat([s[4] for s in settled], 1)  # (C, n) lens margin of each top cell's box
+        frame, cell = occupied.nonzero().unbind(1)
+        _fill(out, grid, frames.start + frame, _unravel(index[cell], tshape) * top, top, config, rig)
+        frame, root = undecided.nonzero().unbind(1)  # (m,) each: root = column of the pair's top cell
+        start = _unravel(index[root], tshape) * top  # (m, 3) first voxel of each pair's cell
+        edge = top
+        while len(frame):
+            if edge > f:
+                edge //= 2
+                start = (start[:, None] + children * edge).reshape(-1, 3)  # (8m, 3)
+                frame, root = frame.repeat_interleave(8), root.repeat_interleave(8)
+                keep = (start < size).all(1)
+                start, frame, root = start[keep], frame[keep], root[keep]
+            # the lens curvature bound of a box shrinks with the square of its edge
+            margin = config.coarse_margin_px + curvature[:, root] * (edge / top) ** 2  # (C, m)
+            occupied, empty, votes = _classify_boxes(rig, sat, grid, start, edge, frame, margin, act, need)
+            _fill(out, grid, frames.start + frame[occupied], start[occupied], edge, config, rig)
+            undecided = ~(occupied | empty)
+            start, frame, root = start[undecided], frame[undecided], root[undecided]
+            if edge == f:
+                votes = tuple(v[:, undecided] for v in votes)
+                refined += _carve_cells(out, rig, sil[frames], grid, start, edge, frames.start, frame, votes,
+                                        need, config)
+                break
+    out = out.view(F, *grid.shape)
     return (out[0] if single else out), refined
 
 
+def _fill(out: torch.Tensor, grid: VoxelGrid, frame: torch.Tensor, start: torch.Tensor, edge: int,
+          config: HullConfig, rig: _Rig) -> None:
+    """Set every voxel of the cells of edge ``edge`` starting at start (n, 3), in frames frame (n,), of the flat
+    occupancy out (F*X*Y*Z,) bool (cells partial at the far faces are clipped)."""
+    if not len(frame):
+        return
+    size = torch.tensor(grid.shape, device=out.device)
+    offsets = _unravel(torch.arange(edge**3, device=out.device), (edge,) * 3)  # (edge^3, 3)
+    step = max(1, _voxels_per_chunk(config, rig.C, 1, rig.dtype) // edge**3)
+    for s in range(0, len(frame), step):
+        ijk = start[s:s + step, None] + offsets  # (m, edge^3, 3)
+        out[_flat(grid, frame[s:s + step, None], ijk)[(ijk < size).all(-1)]] = True
+
+
+def _flat(grid: VoxelGrid, frame: torch.Tensor, ijk: torch.Tensor) -> torch.Tensor:
+    """Index into a flat (F*X*Y*Z,) occupancy of voxels ijk (..., 3) in frames frame (...)."""
+    _, Y, Z = grid.shape
+    return frame * grid.numel + (ijk[..., 0] * Y + ijk[..., 1]) * Z + ijk[..., 2]
+
+
+def _carve_cells(out: torch.Tensor, rig: _Rig, sil: torch.Tensor, grid: VoxelGrid, start: torch.Tensor, edge: int,
+                 first: int, frame: torch.Tensor, votes: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+                 need: torch.Tensor, config: HullConfig) -> int:
+    """Carve voxel by voxel the cells of edge ``edge`` from voxels start (m, 3), each in its own frame (m,) of
+    silhouettes (Fb, C, H, W) (frame ``first`` of out), into the flat occupancy out; returns how many voxels.
+
+    votes: per camera and cell (C, m) bool, whether it surely sees every voxel, surely sees every voxel as
+    background, and whether it is unsettled. A settled camera's votes are the same for every voxel of the cell,
+    so only the unsettled ones project the cell's voxels: the exact rule of ``_voxel_occupancy``, vote by vote.
+    """
+    seen_lo, out_lo, unsettled = votes
+    dev = out.device
+    V = edge**3
+    size = torch.tensor(grid.shape, device=dev)
+    offsets_flat = torch.arange(V, device=dev)
+    offsets = _unravel(offsets_flat, (edge,) * 3)  # (V, 3) voxels of a cell
+    flat_sil = sil.reshape(-1)  # (Fb*C*H*W,)
+    origin = grid.origin_tensor(dev, rig.dtype)
+    step = max(1, _voxels_per_chunk(config, 1, 1, rig.dtype) // V)
+    count = 0
+    for s in range(0, len(frame), step):
+        cells = slice(s, s + step)
+        ijk = start[cells, None] + offsets  # (m, V, 3)
+        centres = origin + grid.voxel_size * ijk.to(rig.dtype)  # (m, V, 3) as _voxel_occupancy computes them
+        fr = frame[cells]
+        unset = unsettled[:, cells]  # (C, m)
+        n_seen = (seen_lo[:, cells] & ~unset).sum(0, dtype=torch.int32).repeat_interleave(V)  # (m V,) settled votes
+        n_out = (out_lo[:, cells] & ~unset).sum(0, dtype=torch.int32).repeat_interleave(V)
+        for c in range(rig.C):
+            todo = unset[c].nonzero()[:, 0]  # (k,) cells camera c must carve voxel by voxel
+            if not len(todo):
+                continue
+            u, v, z = (w[0] for w in rig.project(centres[todo].view(-1, 3), c))  # (k V,) each
+            u, v = torch.round(u), torch.round(v)
+            seen = (z > 0) & (u >= 0) & (u <= rig.last_u[c]) & (v >= 0) & (v <= rig.last_v[c])  # NaN is unseen
+            zero = torch.zeros_like(u)
+            view = ((fr[todo] * rig.C + c) * (rig.H * rig.W)).repeat_interleave(V)
+            pixel = view + torch.where(seen, v, zero).long() * rig.W + torch.where(seen, u, zero).long()
+            slot = (todo[:, None] * V + offsets_flat).view(-1)  # (k V,) distinct
+            n_seen.index_add_(0, slot, seen.to(torch.int32))
+            n_out.index_add_(0, slot, (seen & ~flat_sil[pixel]).to(torch.int32))
+        occupied = (n_seen >= need[fr].repeat_interleave(V)) & (n_out <= rig.tolerance)  # (m V,)
+        flat = _flat(grid, fr[:, None] + first, ijk).view(-1)
+        if bool((start[cells] + edge > size).any()):  # cells partial at the far faces
+            inside = (ijk < size).all(-1).view(-1)
+            flat, occupied = flat[inside], occupied[inside]
+        out[flat] = occupied
+        count += len(flat)
+    return count
+
+
+def _classify_boxes(rig: _Rig, sat: torch.Tensor, grid: VoxelGrid, start: torch.Tensor, edge: int,
+                    frame: torch.Tensor, margin: torch.Tensor, active: torch.Tensor, need: torch.Tensor,
+                    ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """Settle the cells of edge ``edge`` from voxels start (n, 3), each in its own frame (n,) of the summed-area
+    tables sat (Fb, C*(H+1)*(W+1)), with pixel margins (C, n): whether each is surely occupied, surely empty (n,),
+    and the votes ``_carve_cells`` needs (``_settle``).
+
+    A cell's box is that of its voxel centres (clipped to the grid), not of its corners: for a box wholly in
+    front of a camera the pinhole image of every point inside lies in the convex hull of the corners' images,
+    so only rounding and the lens curvature (``margin``) widen it.
+    """
+    size = torch.tensor(grid.shape, device=start.device)
+    last = torch.minimum(start + edge, size) - 1  # (n, 3)
+    corners = torch.where(_CORNERS.to(start.device)[None], last[:, None], start[:, None])  # (n, 8, 3)
+    world = grid.origin_tensor(start.device, rig.dtype) + grid.voxel_size * corners.reshape(-1, 3).to(rig.dtype)
+    u, v, z = (w.view(rig.C, -1, 8) for w in rig.project(world))  # (C, n, 8) each
+    lo = torch.stack([u.amin(-1), v.amin(-1)], 1) - margin[:, None]  # (C, 2, n)
+    hi = torch.stack([u.amax(-1), v.amax(-1)], 1) + margin[:, None]
+    front = z.amin(-1) > rig.depth_tol  # (C, n)
+    behind = z.amax(-1) < -rig.depth_tol
+    lo, hi = torch.round(lo), torch.round(hi)
+    front &= torch.isfinite(lo).all(1) & torch.isfinite(hi).all(1)
+    return _settle(rig, sat, lo, hi, front, behind, active[frame].T, need[frame], frame)
+
+
 def _classify_cells(rig: _Rig, sat: torch.Tensor, grid: VoxelGrid, f: int, cells_x: range, config: HullConfig,
-                    active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                    active: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """Settle the cells of the coarse x-slab ``cells_x`` where the footprint bounds allow.
 
     sat: summed-area tables (Fb, C*(H+1)*(W+1)) int32; active (Fb, C) bool: the views that vote.
     Returns the flat coarse indices (n,) of the slab's cells; per frame, whether each is surely occupied and surely
-    empty (Fb, n) bool; and whether each lies wholly in front of every camera (n,) bool.
+    empty (Fb, n) bool; whether each lies wholly in front of every camera (n,) bool; and the lens curvature
+    margin of each cell's box (C, n) in pixels.
     """
     dev = sat.device
     cX, cY, cZ = (-(-s // f) for s in grid.shape)
@@ -645,49 +768,68 @@ def _classify_cells(rig: _Rig, sat: torch.Tensor, grid: VoxelGrid, f: int, cells
     behind = _pool(zc, torch.maximum) < -rig.depth_tol
     lo, hi = torch.round(lo).flatten(2), torch.round(hi).flatten(2)  # (C, 2, n) pixel range of the cell
     front = front.flatten(1) & torch.isfinite(lo).all(1) & torch.isfinite(hi).all(1)
-    behind = behind.flatten(1)
 
+    occupied, empty, _ = _settle(rig, sat, lo, hi, front, behind.flatten(1), active[:, :, None], rig.needed(active))
+    ci = torch.arange(a0, a0 + nx, device=dev)[:, None, None]
+    cj = torch.arange(cY, device=dev)[None, :, None]
+    ck = torch.arange(cZ, device=dev)[None, None, :]
+    index = ((ci * cY + cj) * cZ + ck).reshape(-1)
+    return index, occupied, empty, front.all(0), (_CURVATURE_SAFETY * curvature).flatten(1)
+
+
+def _settle(rig: _Rig, sat: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, front: torch.Tensor,
+            behind: torch.Tensor, active: torch.Tensor, need: torch.Tensor, frame: torch.Tensor | None = None,
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Whether cells are surely occupied and surely empty, from their rounded pixel boxes lo, hi (C, 2, n) and
+    whether each is wholly in front of, wholly behind each camera (C, n).
+
+    Without ``frame``: every cell in every frame of sat (Fb, ...), active (Fb, C, 1), need (Fb, 1) -> (Fb, n).
+    With frame (n,): each cell in its own frame, active (C, n), need (n,) -> (n,). Also returns per camera and cell
+    whether it surely sees every voxel, surely sees every voxel as background, and whether its votes differ from
+    voxel to voxel (C, n) each (with frame; (Fb, C, n) without).
+    """
     last = torch.stack([rig.last_u, rig.last_v], 1)  # (C, 2, 1)
     inside = front & ((lo >= 0) & (hi <= last)).all(1)  # whole box on the image
     outside = front & ((hi < 0) | (lo > last)).any(1)  # box off the image
     zero = torch.zeros_like(lo)
     lo = torch.where(front[:, None], torch.minimum(torch.maximum(lo, zero), last), zero).long()
     hi = torch.where(front[:, None], torch.minimum(torch.maximum(hi, zero), last), zero).long()
-    count, area = _box_counts(sat, rig, lo, hi)  # (Fb, C, n), (C, n)
+    count, area = _box_counts(sat, rig, lo, hi, frame)  # (Fb, C, n) or (C, n), (C, n)
     empty_box = count == 0
     full_box = count == area
 
     # Bounds, over the cell's voxels, on each camera's seeing, outside and inside votes.
     on_image = front & ~outside  # (C, n) the reachable pixels are the clipped box
-    a = active[:, :, None]  # (Fb, C, 1)
-    seen_lo = inside & a  # (Fb, C, n)
-    seen_hi = ~(behind | outside) & a
-    out_lo = inside & empty_box & a  # (Fb, C, n)
+    seen_lo = inside & active  # (Fb, C, n) or (C, n)
+    seen_hi = ~(behind | outside) & active
+    out_lo = inside & empty_box & active
     out_hi = seen_hi & ~(on_image & full_box)
     in_hi = seen_hi & ~(on_image & empty_box)
-    need, tol = rig.needed(active), rig.tolerance  # (Fb, 1), int
-    occupied = (seen_lo.sum(1) >= need) & (out_hi.sum(1) <= tol)  # (Fb, n)
+    tol = rig.tolerance
+    occupied = (seen_lo.sum(-2) >= need) & (out_hi.sum(-2) <= tol)  # (Fb, n) or (n,)
     # An occupied voxel has >= need seeing cameras, <= tol of them outside, so >= need - tol inside.
-    empty = (seen_hi.sum(1) < need) | (out_lo.sum(1) > tol) | (in_hi.sum(1) < need - tol)
-
-    ci = torch.arange(a0, a0 + nx, device=dev)[:, None, None]
-    cj = torch.arange(cY, device=dev)[None, :, None]
-    ck = torch.arange(cZ, device=dev)[None, None, :]
-    index = ((ci * cY + cj) * cZ + ck).reshape(-1)
-    return index, occupied, empty, front.all(0)
+    empty = (seen_hi.sum(-2) < need) | (out_lo.sum(-2) > tol) | (in_hi.sum(-2) < need - tol)
+    # A camera's vote is the same for every voxel when it surely does not see the cell, or surely sees it all
+    # as object (no possible outside vote) or all as background (surely outside).
+    unsettled = seen_hi & ~(seen_lo & (out_lo | ~out_hi))
+    return occupied, empty, (seen_lo, out_lo, unsettled)
 
 
-def _box_counts(sat: torch.Tensor, rig: _Rig, lo: torch.Tensor, hi: torch.Tensor):
-    """Object pixels (Fb, C, n) in the inclusive pixel boxes lo..hi (C, 2, n) long, and their areas (C, n)."""
+def _box_counts(sat: torch.Tensor, rig: _Rig, lo: torch.Tensor, hi: torch.Tensor, frame: torch.Tensor | None = None):
+    """Object pixels (Fb, C, n) in the inclusive pixel boxes lo..hi (C, 2, n) long, and their areas (C, n);
+    with frame (n,), each box's count in its own frame only: (C, n)."""
     W1 = rig.W + 1
     base = torch.arange(rig.C, device=lo.device)[:, None] * ((rig.H + 1) * W1)  # (C, 1)
     u0, v0, u1, v1 = lo[:, 0], lo[:, 1], hi[:, 0] + 1, hi[:, 1] + 1
+    if frame is not None:
+        base = base + frame * sat.shape[1]  # (C, n)
+        sat = sat.view(1, -1)
 
     def at(uu, vv):
-        return sat[:, base + vv * W1 + uu]  # (Fb, C, n)
+        return sat[:, base + vv * W1 + uu]  # (Fb, C, n), or (1, C, n) with frame
 
     count = at(u1, v1) - at(u0, v1) - at(u1, v0) + at(u0, v0)
-    return count, (u1 - u0) * (v1 - v0)
+    return (count if frame is None else count[0]), (u1 - u0) * (v1 - v0)
 
 
 def _summed_area(sil: torch.Tensor) -> torch.Tensor:
@@ -697,7 +839,9 @@ def _summed_area(sil: torch.Tensor) -> torch.Tensor:
     """
     Fb, C, H, W = sil.shape
     table = torch.zeros(Fb, C, H + 1, W + 1, dtype=torch.int32, device=sil.device)
-    table[:, :, 1:, 1:] = sil.to(torch.int32).cumsum(2, dtype=torch.int32).cumsum(3, dtype=torch.int32)
+    inner = table[:, :, 1:, 1:]
+    torch.cumsum(sil, 2, dtype=torch.int32, out=inner)  # into the table: no (Fb, C, H, W) temporaries
+    inner.cumsum_(3)
     return table.reshape(Fb, -1)
 
 

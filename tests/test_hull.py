@@ -455,7 +455,7 @@ def test_bad_inputs():
     ("voxel_size", 0.0, "finite number > 0, got 0.0"),
     ("missing_silhouettes", "skip", r"\[.abstain., .error.\], got .skip."),
     ("disagreement", 0.0, "> 0 and <= 1, got 0.0"),
-    ("max_grid_bytes", 10, ">= 65536, got 10"),
+    ("max_grid_bytes", 10, ">= 1024, got 10"),
     ("coarse_margin_px", -0.5, ">= 0, got -0.5"),
     ("chunk_bytes", 1000, ">= 65536, got 1000"),
     ("supersample", 0, ">= 1, got 0"),
@@ -655,5 +655,6 @@ def test_empty_hull_and_over_budget_grid_are_refused(arm_small):
     fits = float(str(e.value).split("a voxel_size of ")[1].split(" m")[0])
     assert "GiB" in str(e.value) and fits > 0.0002
     numel = scene_grid(scene, dataclasses.replace(config, voxel_size=fits)).numel
-    assert numel * scene.frames * 5 <= config.max_grid_bytes  # the size it names fits
-    assert numel * scene.frames * 5 > 0.5 * config.max_grid_bytes  # and is not far too coarse
+    per_voxel = 1 / 8 + 1  # a bit-packed hull and a one-byte fraction a frame
+    assert numel * scene.frames * per_voxel <= config.max_grid_bytes  # the size it names fits
+    assert numel * scene.frames * per_voxel > 0.5 * config.max_grid_bytes  # and is not far too coarse

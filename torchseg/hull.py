@@ -44,8 +44,9 @@ _DEPTH_TOLERANCE = 1e-5
 #: until a round keeps more than this fraction of the volume.
 _BOUNDS_ROUNDS = 4
 _BOUNDS_SETTLED = 0.8
-#: Bytes per voxel and frame the working grid holds: the hull (bool), and its inside fraction (float32).
-_HULL_BYTES, _FRACTION_BYTES = 1, 4
+#: Bytes per voxel and frame the working grid holds at most (``framestore.FrameStore``): the hull bit-packed,
+#: its inside fraction as one byte (a count of supersample^3 <= 255 sub-voxels), else float32.
+_HULL_BYTES, _FRACTION_BYTES, _FRACTION_FLOAT_BYTES = 1 / 8, 1, 4
 #: Lens curvature margin = this times the summed second differences of the projected
 #: cell corners: the interpolation bound L^2 |g''| / 8 with a safety factor of 2.
 _CURVATURE_SAFETY = 0.25
@@ -75,8 +76,9 @@ class HullConfig:
     chunk_bytes: int = 256 * 2**20
     """Memory budget of the largest intermediate, in bytes."""
     max_grid_bytes: int = 4 * 2**30
-    """Memory budget of the working grid (every frame's hull and inside fractions), in bytes: a voxel size
-    that needs more is refused before anything is carved, with the voxel size that fits."""
+    """Memory budget of every frame's stored hull and inside fractions (bit-packed and cropped), in bytes: a voxel
+    size whose hulls could need more is refused before anything is carved, with the voxel size that fits; fractions
+    that would pass it are dropped with a warning (the motion searches then score against the binary hulls)."""
     supersample: int = 4
     """``occupancy_fractions``: sub-samples per voxel edge (s^3 per voxel); a voxel's fraction is their share inside."""
     fractions: bool = True
@@ -94,7 +96,7 @@ class HullConfig:
         if not isinstance(self.fractions, bool):
             raise ConfigError(f"hull.fractions: expected true or false, got {plain(self.fractions)}")
         for name, low in (("max_disagreeing_views", 0), ("min_views", 1), ("coarse_factor", 1), ("supersample", 1),
-                          ("chunk_bytes", 2**16), ("max_grid_bytes", 2**16)):
+                          ("chunk_bytes", 2**16), ("max_grid_bytes", 2**10)):
             check_number(f"hull.{name}", getattr(self, name), integer=True, minimum=low)
         if self.outside_image not in OUTSIDE_IMAGE:
             raise ConfigError(f"hull.outside_image: expected one of {list(OUTSIDE_IMAGE)}, "
@@ -327,8 +329,10 @@ def screen_views(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(
     room = config.max_absent_views - absent.sum(1)  # (F,) views each frame may still leave out
     if config.disagreement < 1 and C > 2 and bool((room > 0).any()):
         loose = replace(config, max_disagreeing_views=config.max_disagreeing_views + 1)
-        agreed = carve(scene.cameras, scene.silhouettes, grid, loose, absent)  # (F, X, Y, Z)
-        share = _rejected_share(scene, grid, agreed, absent, loose)  # (F, C), 0 where absent
+        step = max(1, config.chunk_bytes // grid.numel)  # frames whose hulls are held at once
+        share = torch.cat([_rejected_share(scene, grid, carve(scene.cameras, scene.silhouettes[s:s + step], grid,
+                                                              loose, absent[s:s + step]), absent[s:s + step], loose, s)
+                           for s in range(0, F, step)])  # (F, C), 0 where absent
         rank = share.argsort(1, descending=True).argsort(1)  # (F, C) 0 for the worst view
         dropped = (share >= config.disagreement) & (rank < room[:, None])
         for f, c in dropped.nonzero().tolist():
@@ -340,12 +344,13 @@ def screen_views(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(
 
 
 def _rejected_share(scene: Scene, grid: VoxelGrid, agreed: torch.Tensor, absent: torch.Tensor,
-                    config: HullConfig) -> torch.Tensor:
-    """(F, C): per frame and view, the share of the ``agreed`` hull voxels it sees that its mask rejects."""
+                    config: HullConfig, first: int = 0) -> torch.Tensor:
+    """(F', C): per frame and view, the share of the ``agreed`` hull voxels (F', X, Y, Z) of the scene's frames
+    first, first + 1, ... that it sees and its mask rejects; absent (F', C)."""
     rig = _Rig(scene.cameras.to(scene.device), grid, config)
     F, C = absent.shape
     share = torch.zeros(F, C, dtype=torch.float64, device=scene.device)
-    flat_sil = scene.silhouettes.reshape(F, C, -1)
+    flat_sil = scene.silhouettes[first:first + F].reshape(F, C, -1)
     step = _voxels_per_chunk(config, C, 1, rig.dtype)
     for f in range(F):
         ijk_all = agreed[f].nonzero()
@@ -388,7 +393,8 @@ def scene_grid(scene: Scene, config: HullConfig = HullConfig()) -> VoxelGrid:
 
 def _check_grid_budget(grid: VoxelGrid, bounds, frames: int, config: HullConfig) -> None:
     """Refuse, before anything is allocated, a grid whose hulls (and fractions) exceed ``max_grid_bytes``."""
-    per_voxel = frames * (_HULL_BYTES + (_FRACTION_BYTES if config.fractions else 0))
+    fraction = _FRACTION_BYTES if config.supersample**3 <= 255 else _FRACTION_FLOAT_BYTES
+    per_voxel = frames * (_HULL_BYTES + (fraction if config.fractions else 0))
     if grid.numel * per_voxel <= config.max_grid_bytes:
         return
     fits = config.voxel_size * (grid.numel * per_voxel / config.max_grid_bytes) ** (1 / 3)

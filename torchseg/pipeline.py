@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from . import clustering, hull, kinematics, segmentation, triangulation
+from . import clustering, framestore, hull, kinematics, segmentation, triangulation
 from .clustering import PointClusters
 from .config import Config
 from .errors import SceneError, ShapeError, TorchsegWarning
@@ -42,8 +42,8 @@ class RunResult:
     scene: Scene
     config: Config
     grid: VoxelGrid
-    hulls: torch.Tensor
-    """(F, X, Y, Z) bool visual hull of every frame"""
+    hulls: framestore.FrameStore
+    """frame -> (X, Y, Z) bool visual hull of every frame (``hulls[k]``; kept bit-packed and cropped)"""
     tracks: Tracks
     clusters: PointClusters
     segmentation: Segmentation
@@ -85,9 +85,8 @@ def _run(scene: Scene, config: Config | None, progress: Progress | None) -> RunR
     with _timed(timings, "hull"):
         grid = hull.scene_grid(scene, config.hull)
         scene = hull.screen_views(scene, grid, config.hull)  # missing and disagreeing views abstain
-        hulls = hull.visual_hulls(scene, grid, config.hull)  # (F, X, Y, Z)
-        grid, hulls = hull.crop_to_occupied(grid, hulls)
-        fractions = hull.visual_hull_fractions(scene, grid, config.hull, hulls) if config.hull.fractions else None
+        # frame -> (X, Y, Z) hull and fractions, kept compact; the grid cropped to what any frame occupies
+        grid, hulls, fractions = framestore.carve_frames(scene, grid, config.hull)
     progress("hull", 1, 1)
 
     with _timed(timings, "triangulation"):
@@ -98,6 +97,7 @@ def _run(scene: Scene, config: Config | None, progress: Progress | None) -> RunR
         clusters = clustering.cluster_points(tracks, [], ref, config.clustering)
         state = segmentation.start(hulls[ref], grid, tracks, ref, clusters.clusters,
                                    fractions[ref] if fractions is not None else None)
+        framestore.compact_state(state, fractions.levels if fractions is not None else None)
         history = []
         order = segmentation.frame_order(F, ref)
         for done, k in enumerate(order, start=1):

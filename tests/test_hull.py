@@ -344,6 +344,24 @@ def test_fractions_equal_dense_carving_pooled(shape, s, budget, device, ring_sce
         assert torch.equal(got, carve(cams, sil, grid, config).float())
 
 
+@pytest.mark.parametrize("s", [2, 4])
+def test_fractions_near_given_hulls_equal_dense_carving_pooled_in_the_band(s, ring_scene):
+    """With the binary hulls given, each frame's surface band (settled camera by camera) is the dense carving of
+    the subdivided grid pooled, with distortion and a view absent in one frame; the rest is the binary hull."""
+    cams, sil = ring_scene
+    grid = VoxelGrid((-0.3, -0.25, -0.28), 0.6 / 14, (14, 12, 13))
+    absent = torch.zeros(3, 5, dtype=torch.bool)
+    absent[1, 3] = True
+    config = HullConfig(supersample=s, max_disagreeing_views=1)
+    hulls = carve(cams, sil, grid, config, absent)
+    got = occupancy_fractions(cams, sil, grid, config, hulls=hulls, absent=absent)
+    want = pooled(carve_dense(cams, sil, grid.subdivide(s), config, absent), s)
+    h = hulls[:, None].float()
+    band = ((torch.nn.functional.max_pool3d(h, 3, 1, 1) > 0) & ~(-torch.nn.functional.max_pool3d(-h, 3, 1, 1) > 0))[:, 0]
+    assert torch.equal(got[band], want[band]) and torch.equal(got[~band], hulls[~band].float())
+    assert 0 < int(((got > 0) & (got < 1)).sum()) < int(band.sum())
+
+
 def test_fractions_approach_the_true_occupancy_of_a_ball():
     # a ball seen by 8 cameras: its visual hull is nearly the ball, whose per-voxel occupancy is known
     cams = ring_cameras(C=8, size=(320, 240), focal=300.0)

@@ -252,6 +252,9 @@ def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: Voxel
         flat_sil = sil[frames].reshape(Fb, -1)
         todo = undecided.nonzero()[:, 0]  # (M,) flat voxel indices
         todo_ijk = _unravel(todo, grid.shape)
+        if hulls is not None:  # one frame: each band voxel is a cell of s^3 sub-voxels, settled camera by camera
+            out[frames, todo] = _band_fractions(rig, sil[frames], fine, todo_ijk * s, s, config, active[frames])
+            continue
         step = max(1, _voxels_per_chunk(config, rig.C, Fb, rig.dtype) // s**3)
         for start in range(0, len(todo), step):
             ijk = (todo_ijk[start:start + step, None, :] * s + offsets).reshape(-1, 3)  # (m s^3, 3) sub-voxels
@@ -259,6 +262,31 @@ def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: Voxel
             out[frames, todo[start:start + step]] = inside.sum(-1, dtype=torch.int32).to(torch.float32) / s**3
     out = out.reshape(F, *grid.shape)
     return out[0] if single else out
+
+
+def _band_fractions(rig: _Rig, sil: torch.Tensor, fine: VoxelGrid, start: torch.Tensor, s: int, config: HullConfig,
+                    active: torch.Tensor) -> torch.Tensor:
+    """The share (m,) float32 of occupied sub-voxels in the cells of edge s from fine voxels start (m, 3), in the
+    one frame of silhouettes (1, C, H, W): ``_carve_cells`` after the box test, whose lens margin comes from the
+    lattice of the fine grid's top cells as in ``carve``."""
+    top = s
+    while -(-max(fine.shape) // top) > _TOP_CELLS:
+        top *= 2
+    sat = _summed_area(sil)
+    curvature = torch.cat([_classify_cells(rig, sat, fine, top, cells_x, config, active)[4]
+                           for cells_x in _slabs(rig, fine, top, slice(0, 1), config)], 1)  # (C, top cells)
+    tshape = tuple(-(-n // top) for n in fine.shape)
+    t = start // top
+    root = (t[:, 0] * tshape[1] + t[:, 1]) * tshape[2] + t[:, 2]
+    margin = config.coarse_margin_px + curvature[:, root] * (s / top) ** 2  # (C, m)
+    frame = torch.zeros(len(start), dtype=torch.long, device=start.device)
+    need = rig.needed(active)[:, 0]
+    occupied, empty, votes = _classify_boxes(rig, sat, fine, start, s, frame, margin, active, need)
+    share = occupied.to(torch.float32)
+    todo = ~(occupied | empty)
+    inside = _carve_cells(rig, sil, fine, start[todo], s, frame[todo], tuple(v[:, todo] for v in votes), need, config)
+    share[todo] = inside.sum(1, dtype=torch.int32).to(torch.float32) / s**3
+    return share
 
 
 def visual_hull_fractions(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(),
@@ -633,25 +661,35 @@ def _carve_coarse_to_fine(cameras, silhouettes, grid, config, absent=None):
             start, frame, root = start[undecided], frame[undecided], root[undecided]
             if edge == f:
                 votes = tuple(v[:, undecided] for v in votes)
-                refined += _carve_cells(out, rig, sil[frames], grid, start, edge, frames.start, frame, votes,
-                                        need, config)
+                occupancy = _carve_cells(rig, sil[frames], grid, start, edge, frame, votes, need, config)
+                refined += _fill(out, grid, frames.start + frame, start, edge, config, rig, occupancy)
                 break
     out = out.view(F, *grid.shape)
     return (out[0] if single else out), refined
 
 
 def _fill(out: torch.Tensor, grid: VoxelGrid, frame: torch.Tensor, start: torch.Tensor, edge: int,
-          config: HullConfig, rig: _Rig) -> None:
-    """Set every voxel of the cells of edge ``edge`` starting at start (n, 3), in frames frame (n,), of the flat
-    occupancy out (F*X*Y*Z,) bool (cells partial at the far faces are clipped)."""
+          config: HullConfig, rig: _Rig, occupancy: torch.Tensor | None = None) -> int:
+    """Write the voxels of the cells of edge ``edge`` starting at start (n, 3), in frames frame (n,), into the flat
+    occupancy out (F*X*Y*Z,) bool: True, or their occupancy (n, edge^3) bool; cells partial at the far faces are
+    clipped. Returns how many voxels were written."""
     if not len(frame):
-        return
+        return 0
     size = torch.tensor(grid.shape, device=out.device)
     offsets = _unravel(torch.arange(edge**3, device=out.device), (edge,) * 3)  # (edge^3, 3)
     step = max(1, _voxels_per_chunk(config, rig.C, 1, rig.dtype) // edge**3)
+    partial = bool((start + edge > size).any())
+    count = 0
     for s in range(0, len(frame), step):
         ijk = start[s:s + step, None] + offsets  # (m, edge^3, 3)
-        out[_flat(grid, frame[s:s + step, None], ijk)[(ijk < size).all(-1)]] = True
+        flat = _flat(grid, frame[s:s + step, None], ijk)
+        value = True if occupancy is None else occupancy[s:s + step]
+        if partial:
+            inside = (ijk < size).all(-1)
+            flat, value = flat[inside], (value if occupancy is None else value[inside])
+        out[flat.reshape(-1)] = value if occupancy is None else value.reshape(-1)
+        count += flat.numel()
+    return count
 
 
 def _flat(grid: VoxelGrid, frame: torch.Tensor, ijk: torch.Tensor) -> torch.Tensor:
@@ -660,31 +698,30 @@ def _flat(grid: VoxelGrid, frame: torch.Tensor, ijk: torch.Tensor) -> torch.Tens
     return frame * grid.numel + (ijk[..., 0] * Y + ijk[..., 1]) * Z + ijk[..., 2]
 
 
-def _carve_cells(out: torch.Tensor, rig: _Rig, sil: torch.Tensor, grid: VoxelGrid, start: torch.Tensor, edge: int,
-                 first: int, frame: torch.Tensor, votes: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
-                 need: torch.Tensor, config: HullConfig) -> int:
+def _carve_cells(rig: _Rig, sil: torch.Tensor, grid: VoxelGrid, start: torch.Tensor, edge: int,
+                 frame: torch.Tensor, votes: tuple[torch.Tensor, torch.Tensor, torch.Tensor], need: torch.Tensor,
+                 config: HullConfig) -> torch.Tensor:
     """Carve voxel by voxel the cells of edge ``edge`` from voxels start (m, 3), each in its own frame (m,) of
-    silhouettes (Fb, C, H, W) (frame ``first`` of out), into the flat occupancy out; returns how many voxels.
+    silhouettes (Fb, C, H, W): occupancy (m, edge^3) bool of each cell's voxels in C order (those past the grid's
+    far faces are carved too, and must be dropped).
 
     votes: per camera and cell (C, m) bool, whether it surely sees every voxel, surely sees every voxel as
     background, and whether it is unsettled. A settled camera's votes are the same for every voxel of the cell,
     so only the unsettled ones project the cell's voxels: the exact rule of ``_voxel_occupancy``, vote by vote.
     """
     seen_lo, out_lo, unsettled = votes
-    dev = out.device
+    dev = start.device
     V = edge**3
-    size = torch.tensor(grid.shape, device=dev)
     offsets_flat = torch.arange(V, device=dev)
     offsets = _unravel(offsets_flat, (edge,) * 3)  # (V, 3) voxels of a cell
     flat_sil = sil.reshape(-1)  # (Fb*C*H*W,)
     origin = grid.origin_tensor(dev, rig.dtype)
+    result = torch.empty(len(frame), V, dtype=torch.bool, device=dev)
     step = max(1, _voxels_per_chunk(config, 1, 1, rig.dtype) // V)
-    count = 0
     for s in range(0, len(frame), step):
         cells = slice(s, s + step)
-        ijk = start[cells, None] + offsets  # (m, V, 3)
-        centres = origin + grid.voxel_size * ijk.to(rig.dtype)  # (m, V, 3) as _voxel_occupancy computes them
-        fr = frame[cells]
+        centres = origin + grid.voxel_size * (start[cells, None] + offsets).to(rig.dtype)  # (m, V, 3) as
+        fr = frame[cells]  # _voxel_occupancy computes them
         unset = unsettled[:, cells]  # (C, m)
         n_seen = (seen_lo[:, cells] & ~unset).sum(0, dtype=torch.int32).repeat_interleave(V)  # (m V,) settled votes
         n_out = (out_lo[:, cells] & ~unset).sum(0, dtype=torch.int32).repeat_interleave(V)
@@ -702,13 +739,8 @@ def _carve_cells(out: torch.Tensor, rig: _Rig, sil: torch.Tensor, grid: VoxelGri
             n_seen.index_add_(0, slot, seen.to(torch.int32))
             n_out.index_add_(0, slot, (seen & ~flat_sil[pixel]).to(torch.int32))
         occupied = (n_seen >= need[fr].repeat_interleave(V)) & (n_out <= rig.tolerance)  # (m V,)
-        flat = _flat(grid, fr[:, None] + first, ijk).view(-1)
-        if bool((start[cells] + edge > size).any()):  # cells partial at the far faces
-            inside = (ijk < size).all(-1).view(-1)
-            flat, occupied = flat[inside], occupied[inside]
-        out[flat] = occupied
-        count += len(flat)
-    return count
+        result[cells] = occupied.view(-1, V)
+    return result
 
 
 def _classify_boxes(rig: _Rig, sat: torch.Tensor, grid: VoxelGrid, start: torch.Tensor, edge: int,

@@ -68,7 +68,7 @@ def test_bad_inputs():
     store[0] = torch.zeros(2, 3, 4, dtype=torch.bool)
     store[1] = torch.zeros(2, 3, 5, dtype=torch.bool)
     with pytest.raises(ShapeError, match="2 shapes"):
-        store.shape
+        _ = store.shape
 
 
 @pytest.fixture(scope="module")

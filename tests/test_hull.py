@@ -357,7 +357,8 @@ def test_fractions_near_given_hulls_equal_dense_carving_pooled_in_the_band(s, ri
     got = occupancy_fractions(cams, sil, grid, config, hulls=hulls, absent=absent)
     want = pooled(carve_dense(cams, sil, grid.subdivide(s), config, absent), s)
     h = hulls[:, None].float()
-    band = ((torch.nn.functional.max_pool3d(h, 3, 1, 1) > 0) & ~(-torch.nn.functional.max_pool3d(-h, 3, 1, 1) > 0))[:, 0]
+    pool = torch.nn.functional.max_pool3d
+    band = ((pool(h, 3, 1, 1) > 0) & ~(-pool(-h, 3, 1, 1) > 0))[:, 0]
     assert torch.equal(got[band], want[band]) and torch.equal(got[~band], hulls[~band].float())
     assert 0 < int(((got > 0) & (got < 1)).sum()) < int(band.sum())
 

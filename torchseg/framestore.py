@@ -147,7 +147,7 @@ def _decode(e: _Entry) -> torch.Tensor:
     return out
 
 
-def carve_frames(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(), batch: int | None = None,
+def carve_frames(scene: Scene, grid: VoxelGrid, config: HullConfig | None = None, batch: int | None = None,
                  ) -> tuple[VoxelGrid, FrameStore, FrameStore | None]:
     """``hull.visual_hulls``, ``hull.crop_to_occupied`` and ``hull.visual_hull_fractions`` of every frame of
     ``scene``, ``batch`` frames at a time (default: as many as ``config.chunk_bytes`` holds densely), into stores.
@@ -159,6 +159,7 @@ def carve_frames(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(
     """
     if not isinstance(scene, Scene):
         raise ShapeError(f"scene: expected a torchseg.Scene, got {type(scene).__name__}")
+    config = config or HullConfig()
     F = scene.frames
     absent = scene.absent
     hulls = FrameStore()

@@ -209,6 +209,49 @@ def test_coarse_to_fine_equals_dense_near_and_behind_cameras():
         assert torch.equal(carve(cams, sil, grid, config), carve_dense(cams, sil, grid, config)), rule
 
 
+@pytest.mark.parametrize("factor", [2, 3])
+@pytest.mark.parametrize("rule", RULES[::2], ids=[RULE_ID.format(**r) for r in RULES[::2]])
+def test_levels_match_per_voxel_reference_with_distortion_and_an_absent_view(rule, factor, reference_scene,
+                                                                             monkeypatch):
+    """Many levels on a small grid (one top cell of 16 or 24 voxels, halved down to the factor): each frame's
+    hull is the per-voxel numpy reference's over the cameras that vote there."""
+    import torchseg.hull as hull
+
+    monkeypatch.setattr(hull, "_TOP_CELLS", 1)
+    cams, grid, sil, votes = reference_scene
+    absent = torch.tensor([[False, False, False], [False, True, False]])  # "narrow" abstains in frame 1
+    config = HullConfig(coarse_factor=factor, **rule)
+    got, refined = _carve_coarse_to_fine(cams, sil, grid, config, absent)
+    want = [reference_rule(*votes[0], len(cams), **rule)]
+    seen, out = reference_votes(cams.select([0, 2]), sil[1, [0, 2]], grid)
+    want.append(reference_rule(seen, out, 2, **rule))
+    np.testing.assert_array_equal(got.numpy(), np.stack(want))
+    assert torch.equal(got, carve_dense(cams, sil, grid, config, absent))
+    assert 0 < refined <= 2 * grid.numel  # voxels of 3-5 px on 64x48 images: few cells settle whole
+
+
+@pytest.mark.parametrize("factor,budget", [(2, 2**28), (3, 2**18), (4, 2**20)])
+@pytest.mark.parametrize("top", [2, 16])
+def test_levels_equal_dense_on_moving_surfaces(factor, budget, top, device, ring_scene, monkeypatch):
+    """Each frame refines its own cells (blobs apart, speckled, one view absent per frame), down several levels,
+    with chunked writes and frame batches: equal to dense carving."""
+    import torchseg.hull as hull
+
+    monkeypatch.setattr(hull, "_TOP_CELLS", top)
+    cams, _ = ring_scene
+    sil = torch.stack([blob_silhouettes(cams, centre=c, radii=(0.1, 0.08, 0.14), seed=i, speckle=p)
+                       for i, (c, p) in enumerate([((-0.1, 0.0, 0.0), 0.0), ((0.1, 0.05, -0.05), 0.005),
+                                                   ((0.0, -0.1, 0.08), 0.0)])]).to(device)
+    absent = torch.zeros(3, 5, dtype=torch.bool, device=device)
+    absent[1, 2] = absent[2, 0] = True
+    grid = VoxelGrid((-0.3, -0.25, -0.28), 0.6 / 37, (37, 29, 26))
+    for rule in (RULES[1], RULES[4], RULES[10]):
+        config = HullConfig(coarse_factor=factor, chunk_bytes=budget, **rule)
+        got, refined = _carve_coarse_to_fine(cams.to(device), sil, grid, config, absent)
+        assert torch.equal(got, carve_dense(cams.to(device), sil, grid, config, absent)), rule
+        assert bool(got.any()) and refined < 0.5 * 3 * grid.numel
+
+
 def test_refinement_grows_with_the_surface():
     cams = ring_cameras(C=6, size=(320, 240), focal=300.0)
     sil = blob_silhouettes(cams, radii=(0.2, 0.2, 0.2), centre=(0, 0, 0), points=100000)
@@ -299,6 +342,25 @@ def test_fractions_equal_dense_carving_pooled(shape, s, budget, device, ring_sce
     assert torch.equal(got, pooled(carve_dense(cams, sil, grid.subdivide(s), config), s))
     if s == 1:
         assert torch.equal(got, carve(cams, sil, grid, config).float())
+
+
+@pytest.mark.parametrize("s", [2, 4])
+def test_fractions_near_given_hulls_equal_dense_carving_pooled_in_the_band(s, ring_scene):
+    """With the binary hulls given, each frame's surface band (settled camera by camera) is the dense carving of
+    the subdivided grid pooled, with distortion and a view absent in one frame; the rest is the binary hull."""
+    cams, sil = ring_scene
+    grid = VoxelGrid((-0.3, -0.25, -0.28), 0.6 / 14, (14, 12, 13))
+    absent = torch.zeros(3, 5, dtype=torch.bool)
+    absent[1, 3] = True
+    config = HullConfig(supersample=s, max_disagreeing_views=1)
+    hulls = carve(cams, sil, grid, config, absent)
+    got = occupancy_fractions(cams, sil, grid, config, hulls=hulls, absent=absent)
+    want = pooled(carve_dense(cams, sil, grid.subdivide(s), config, absent), s)
+    h = hulls[:, None].float()
+    pool = torch.nn.functional.max_pool3d
+    band = ((pool(h, 3, 1, 1) > 0) & ~(-pool(-h, 3, 1, 1) > 0))[:, 0]
+    assert torch.equal(got[band], want[band]) and torch.equal(got[~band], hulls[~band].float())
+    assert 0 < int(((got > 0) & (got < 1)).sum()) < int(band.sum())
 
 
 def test_fractions_approach_the_true_occupancy_of_a_ball():
@@ -412,7 +474,7 @@ def test_bad_inputs():
     ("voxel_size", 0.0, "finite number > 0, got 0.0"),
     ("missing_silhouettes", "skip", r"\[.abstain., .error.\], got .skip."),
     ("disagreement", 0.0, "> 0 and <= 1, got 0.0"),
-    ("max_grid_bytes", 10, ">= 65536, got 10"),
+    ("max_grid_bytes", 10, ">= 1024, got 10"),
     ("coarse_margin_px", -0.5, ">= 0, got -0.5"),
     ("chunk_bytes", 1000, ">= 65536, got 1000"),
     ("supersample", 0, ">= 1, got 0"),
@@ -612,5 +674,6 @@ def test_empty_hull_and_over_budget_grid_are_refused(arm_small):
     fits = float(str(e.value).split("a voxel_size of ")[1].split(" m")[0])
     assert "GiB" in str(e.value) and fits > 0.0002
     numel = scene_grid(scene, dataclasses.replace(config, voxel_size=fits)).numel
-    assert numel * scene.frames * 5 <= config.max_grid_bytes  # the size it names fits
-    assert numel * scene.frames * 5 > 0.5 * config.max_grid_bytes  # and is not far too coarse
+    per_voxel = 1 / 8 + 1  # a bit-packed hull and a one-byte fraction a frame
+    assert numel * scene.frames * per_voxel <= config.max_grid_bytes  # the size it names fits
+    assert numel * scene.frames * per_voxel > 0.5 * config.max_grid_bytes  # and is not far too coarse

@@ -211,7 +211,7 @@ def test_one_or_two_frames_have_nothing_to_flag(arm, frames):
     seg = result.segmentation
     short = dataclasses.replace(seg, motions=seg.motions[:, :frames], scores=seg.scores[:, :frames])
     tracks = SimpleNamespace(points=result.tracks.points[:frames])  # the check reads the points only
-    checked, evidence = check_motions(short, result.hulls[:frames], result.grid, tracks, 0)
+    checked, evidence = check_motions(short, [result.hulls[k] for k in range(frames)], result.grid, tracks, 0)
     assert checked.motion_confidence.shape == (len(seg.segment_ids), frames)
     assert not bool(checked.flagged.any()) and bool(torch.isfinite(evidence.time_z).all())
     assert float(checked.motion_confidence.min()) > 0.9
@@ -230,6 +230,6 @@ def test_config_is_checked():
 def test_bad_inputs_are_refused(arm):
     _, result, _ = arm
     with pytest.raises(ShapeError, match="hulls"):
-        check_motions(result.segmentation, result.hulls[:3], result.grid, result.tracks, 0)
+        check_motions(result.segmentation, [result.hulls[k] for k in range(3)], result.grid, result.tracks, 0)
     with pytest.raises(ShapeError, match="reference_frame"):
         check_motions(result.segmentation, result.hulls, result.grid, result.tracks, 11)

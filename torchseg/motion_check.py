@@ -95,12 +95,13 @@ class Evidence:
     """(S, F) of the original motions, before any replacement (of a flagged one: when it was flagged)"""
 
 
-def check_motions(seg: Segmentation, hulls: torch.Tensor, grid: VoxelGrid, tracks: Tracks, reference_frame: int,
+def check_motions(seg: Segmentation, hulls, grid: VoxelGrid, tracks: Tracks, reference_frame: int,
                   config: MotionCheckConfig | None = None) -> tuple[Segmentation, Evidence]:
     """Confidence (S, F) of every segment's motion, flags, and the flagged motions replaced.
 
     seg: the segmentation (motions (S, F) frame_f_from_ref, ``resolved`` labels on ``grid``,
-    ``segment_points``); hulls (F, X, Y, Z) bool on ``grid``; tracks: points (F, N, 3), NaN
+    ``segment_points``); hulls: frame f -> (X, Y, Z) bool on ``grid`` (an (F, X, Y, Z) tensor or the
+    pipeline's ``FrameStore``, decoded a frame at a time); tracks: points (F, N, 3), NaN
     where unseen. Returns the segmentation with ``motion_confidence`` (S, F) float32 in [0, 1]
     (of the motion it now holds), ``flagged`` (S, F) bool, ``replaced`` (S, F) bool, the
     replaced motions and their ``scores`` (the share of the segment's own voxels they keep
@@ -110,11 +111,12 @@ def check_motions(seg: Segmentation, hulls: torch.Tensor, grid: VoxelGrid, track
     """
     config = config or MotionCheckConfig()
     S, F = seg.motions.batch_shape
-    check_shape("hulls", hulls, (F, *grid.shape))
+    if len(hulls) != F or tuple(hulls[reference_frame if 0 <= reference_frame < F else 0].shape) != grid.shape:
+        raise ShapeError(f"hulls: expected {F} frames of shape {grid.shape}, got {len(hulls)} frames")
     check_shape("tracks.points", tracks.points, (F, None, 3))
     if not 0 <= reference_frame < max(F, 1):
         raise ShapeError(f"reference_frame: expected 0 <= reference_frame < {F}, got {reference_frame}")
-    dev = hulls.device
+    dev = seg.resolved.device
     if S == 0 or F == 0:
         empty = torch.zeros(S, F, device=dev)
         return (dataclasses.replace(seg, motion_confidence=empty + 1, flagged=empty.bool(), replaced=empty.bool()),
@@ -186,7 +188,8 @@ def _take_candidate(cand: RigidMotion, chosen: torch.Tensor) -> RigidMotion:
 class _Context:
     """What every evaluation of candidate motions reads (see ``check_motions``)."""
 
-    hulls: torch.Tensor
+    hulls: object
+    """frame f -> (X, Y, Z) bool: a tensor (F, X, Y, Z), a ``FrameStore`` or a list"""
     grid: VoxelGrid
     own: torch.Tensor
     own_mask: torch.Tensor
@@ -213,34 +216,34 @@ class _Context:
         R = torch.eye(3, dtype=self.own.dtype, device=self.own.device).expand(S, 1, 6, 3, 3)
         ref = self.reference_frame
         share = _share_out(self.own, self.own_mask, RigidMotion(R, shifts.expand(S, 1, 6, 3)),
-                           self.hulls[ref : ref + 1], self.grid, self.chunk_bytes)
+                           [self.hulls[ref]], self.grid, self.chunk_bytes)
         return share[:, 0].mean(-1).nan_to_num(0.0)
 
 
-def _share_out(own: torch.Tensor, own_mask: torch.Tensor, cand: RigidMotion, hulls: torch.Tensor, grid: VoxelGrid,
+def _share_out(own: torch.Tensor, own_mask: torch.Tensor, cand: RigidMotion, hulls, grid: VoxelGrid,
                chunk_bytes: int) -> torch.Tensor:
     """(S, F, K): the share of each segment's points own (S, V, 3) (mask (S, V)) that candidate (S, F, K) moves
-    out of frame f's hull hulls (F, X, Y, Z) (nearest voxel; beyond the grid is out); NaN without points."""
+    out of frame f's hull hulls[f] (X, Y, Z) bool (a tensor (F, X, Y, Z) or a ``FrameStore``; the voxel a point
+    lands in by ``grid.voxel_of``; beyond the grid is out); NaN without points."""
     S, F, K = cand.batch_shape
     V = own.shape[1]
     dev = own.device
     out = torch.full((S, F, K), math.nan, dtype=own.dtype, device=dev)
-    flat = hulls.reshape(-1)
+    n = own_mask.sum(-1)[:, None]  # (S, 1)
     size = torch.tensor(grid.shape, device=dev)
     strides = torch.tensor([grid.shape[1] * grid.shape[2], grid.shape[2], 1], device=dev)
-    origin = grid.origin_tensor(dev, own.dtype)
-    n = own_mask.sum(-1)[:, None, None]  # (S, 1, 1)
-    step = max(1, chunk_bytes // max(1, S * K * V * 3 * 8 * 3))  # moved points and their indices
-    for f0 in range(0, F, step):  # chunks of frames bound the memory
-        f1 = min(F, f0 + step)
-        moved = cand[:, f0:f1].apply(own[:, None, None])  # (S, f, K, V, 3)
-        idx = torch.round((moved - origin) / grid.voxel_size).long()
-        ok = ((idx >= 0) & (idx < size)).all(-1)
-        frame = torch.arange(f0, f1, device=dev)[None, :, None, None]
-        lin = frame * hulls[0].numel() + (idx.clamp_min(0) * strides).sum(-1)
-        inside = ok & flat[lin.clamp_max(flat.numel() - 1)] & own_mask[:, None, None]
-        share = 1 - inside.sum(-1).to(own.dtype) / n.clamp_min(1)
-        out[:, f0:f1] = torch.where(n > 0, share, out[:, f0:f1])
+    step = max(1, chunk_bytes // max(1, S * K * V * 3 * 8 * 3))  # moved points and their indices, per chunk
+    for f in range(F):  # one frame's hull decoded at a time; candidates and segments batched
+        flat = hulls[f].to(dev).reshape(-1)
+        for k0 in range(0, K, step):
+            k1 = min(K, k0 + step)
+            moved = cand[:, f, k0:k1].apply(own[:, None])  # (S, k, V, 3)
+            idx = grid.voxel_of(moved)
+            ok = ((idx >= 0) & (idx < size)).all(-1)
+            lin = (torch.minimum(idx.clamp_min(0), size - 1) * strides).sum(-1)
+            inside = ok & flat[lin] & own_mask[:, None]
+            share = 1 - inside.sum(-1).to(own.dtype) / n.clamp_min(1)
+            out[:, f, k0:k1] = torch.where(n > 0, share, out[:, f, k0:k1])
     return out
 
 

@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .errors import TorchsegWarning, check_choice, check_number
-from .grid import VoxelGrid
+from .errors import TorchsegWarning, check_choice, check_flag, check_number
+from .grid import VoxelGrid, nearest_index
 from .hull import Views
 from .labelling import connected_components
 from .motion import RigidMotion
@@ -79,6 +79,9 @@ class SegmentationConfig:
     """step size of those iterations (in log-assignment per unit of coverage residual)"""
     resolution_smoothness: float = 0.1
     """weight of the resolution's smoothness term (neighbouring voxels alike), relative to the coverage term"""
+    resolution_fractions: bool = True
+    """the resolution rebuilds the frames' inside fractions, each reference voxel carrying its own fraction, where the
+    hull stage computed them (``hull.fractions``); false: the bool hulls, every voxel of mass 1"""
     resolution_proximity: float = 0.0
     """weight of the resolution's proximity term: a voxel's cost of going to a segment grows by this much per voxel of
     distance from that segment's core beyond the nearest core's (decides where the motions cannot)"""
@@ -97,6 +100,7 @@ class SegmentationConfig:
     def __post_init__(self):
         check_number("segmentation.placement_ratio", self.placement_ratio, minimum=1)
         check_choice("segmentation.refine_motions", self.refine_motions, REFINE_CHOICES)
+        check_flag("segmentation.resolution_fractions", self.resolution_fractions)
         check_choice("segmentation.connectivity", self.connectivity, (6, 18, 26))
         for name in ("tolerance_voxels", "min_region_voxels", "max_new_segments", "resolution_iterations",
                      "chunk_bytes"):
@@ -764,11 +768,18 @@ def _resolve(state, config) -> tuple[torch.Tensor, torch.Tensor]:
     log_q = -torch.log(allowed.sum(0).to(state.hull_points.dtype))[vox_of]
     coverage = None
     if frames:
-        hulls = torch.stack([state.hulls[f] for f in frames])
+        mass = None
+        if config.resolution_fractions and all(f in state.occupancy for f in [state.reference_frame, *frames]):
+            # each voxel's share inside the hull is the mass it carries and the mass each frame holds
+            hulls = torch.stack([state.occupancy[f] for f in frames])
+            idx = state.hull_index
+            mass = state.occupancy[state.reference_frame][idx[:, 0], idx[:, 1], idx[:, 2]].to(state.hull_points.dtype)
+        else:
+            hulls = torch.stack([state.hulls[f] for f in frames])
         motions = RigidMotion.stack([RigidMotion.stack([seg.motions[f] for f in frames]) for seg in state.segments])
         single = (allowed.sum(0) == 1)[vox_of]  # pairs whose weight stays 1
         coverage = CoverageFit(state.hull_points, motions, hulls, state.grid, seg_of, vox_of, config.chunk_bytes,
-                               fixed=single)
+                               fixed=single, mass=mass)
     neighbours = _face_neighbours(state)
     proximity = None
     if config.resolution_proximity:
@@ -850,8 +861,9 @@ class CoverageFit:
 
     def __init__(self, points: torch.Tensor, motions: RigidMotion, hulls: torch.Tensor, grid: VoxelGrid,
                  segment: torch.Tensor, voxel: torch.Tensor, chunk_bytes: int = 256 * 2**20,
-                 fixed: torch.Tensor | None = None):
+                 fixed: torch.Tensor | None = None, mass: torch.Tensor | None = None):
         self.points, self.motions, self.grid = points, motions, grid
+        self.mass = mass
         self.free = None if fixed is None else (~fixed).nonzero()[:, 0]
         self.cells = hulls[0].numel()
         T = hulls.shape[0]
@@ -874,7 +886,8 @@ class CoverageFit:
     def _corners(self, t: int, chunk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         R = self.motions.R[:, t].to(self.points.dtype)
         off = self.motions.t[:, t].to(self.points.dtype)
-        return _splat_corners(self.points, R, off, self.grid, self.segment[chunk], self.voxel[chunk], self.cells)
+        lin, w = _splat_corners(self.points, R, off, self.grid, self.segment[chunk], self.voxel[chunk], self.cells)
+        return lin, (w if self.mass is None else w * self.mass[self.voxel[chunk]][:, None])
 
     def _compact(self, t: int):
         """Frame t over only the cells the pairs reach: (target (U,), beyond (U,) bool, [(index, w)] per chunk)."""
@@ -981,7 +994,7 @@ def lands_inside(points: torch.Tensor, motions: RigidMotion, table: torch.Tensor
     L-infinity distance < tolerance voxels. Beyond the grid is outside.
     """
     shift = 1 if tolerance > 0 else 0
-    rounding = torch.floor if tolerance > 0 else torch.round
+    rounding = torch.floor if tolerance > 0 else nearest_index
     return _gather_moved(table, grid, points, motions, False, rounding, shift, chunk_bytes)
 
 

@@ -284,7 +284,7 @@ def test_refine_history_with_views_refines_the_point_segments_on_finer_hulls(mon
         calls.append((views, region.shape[0], tuple(frames), tuple(ref_points.shape), tuple(points.shape)))
         return RigidMotion(motions.R, motions.t + torch.tensor([0.0, 0.0, 1e-3], dtype=motions.t.dtype))
 
-    monkeypatch.setattr(segmentation, "refine_subvoxel", fake)
+    monkeypatch.setattr(segmentation.motions, "refine_subvoxel", fake)  # looked up where refine_history calls it
     segmentation.refine_history(state, config, MotionSearchConfig(subvoxel_factor=1), views="views")
     assert calls == []
     a_before = dict(state.segments[0].motions)

@@ -1,0 +1,95 @@
+"""Volume segmentation of the reference frame by region tracking over the sequence.
+
+For every segment and folded frame k, each reference hull voxel moved by the segment's
+motion ``frame_k_from_ref`` must land inside the frame-k hull dilated by
+``tolerance_voxels`` (the discretisation margin). A segment's candidate mask is the set
+of hull voxels consistent in every folded frame (frames where the segment's own core is
+mostly inconsistent are taken as a failed motion estimate and skipped, so one bad frame
+cannot erase a segment), restricted to the connected components that hold the segment's
+seeds (the voxels at its observation points). Masks only shrink as frames accrue, so the
+region claimed by two segments near a joint shrinks. Labels (FORMAT.md): -1 outside the
+hull, 0 unassigned, -2 ambiguous, k >= 1 segment k. Past the paper, a final resolution
+gives every hull voxel one segment: the assignment under which the segments, moved by
+their motions, best rebuild every folded frame's hull (``_resolve``). The labels also
+break ties: a voxel several masks claim goes to the segments whose motions keep it well
+inside every frame's hull by a stricter, anti-aliased test (``_tie_break``), when any
+does. Points the rigidity clustering left undecided are placed at the end by the
+segments' motions (``_place_points``).
+
+The state is kept per segment as its motion history; masks are recomputed from that
+history after each fold, from per-(segment, frame) consistency rows that are cached,
+so a cluster that splits or a segment found later (from unclaimed volume, with no
+observation points) joins the accumulation with its full history.
+
+Layout, one concept a module; each imports only those above it in this list:
+
+- ``config``: ``SegmentationConfig``, ``REFINE_CHOICES``, the label values
+- ``state``: ``Segment``, ``SegmentationState`` (``start``, ``counts``), the result ``Segmentation``,
+  ``frame_order``, the shared voxel helpers                                      (config)
+- ``consistency``: the voxel tests ``tolerance_table``, ``lands_inside``, ``_lands_well_inside`` and
+  the cached consistency rows                                                    (none of these)
+- ``masks``: the candidate masks from the histories, cores, components, tie-break  (consistency)
+- ``motions``: each segment's motion per frame, ``refine_history``                 (config, state, masks)
+- ``growth``: splits, segments found in unclaimed volume, their pruning            (state, masks, motions)
+- ``resolution``: ``_resolve`` and its terms (``CoverageFit``, ``_splat_corners``)  (consistency, masks)
+- ``finish``: ``fold_frame``, ``finish``, ``relabel``: what the pipeline calls     (all of the above)
+
+Every name is importable from ``torchseg.segmentation`` as before the split.
+"""
+
+from .config import AMBIGUOUS, OUTSIDE, REFINE_CHOICES, UNASSIGNED, SegmentationConfig
+from .consistency import _consistent_rows, _gather_moved, _lands_well_inside, lands_inside, tolerance_table
+from .finish import _all_frames, _place_points, finish, fold_frame, relabel
+from .growth import _discover_segments, _follow_splits, _new_segment_minimum, _prune_pointless, _unplaced_point_voxels
+from .masks import _components, _connected_to, _cores, _tie_break, _update_masks
+from .motions import (
+    _estimate,
+    _neighbour_motions,
+    _own_region,
+    _refine_subvoxel,
+    _refined,
+    _refined_here,
+    _region,
+    _set_motion,
+    refine_history,
+)
+from .resolution import (
+    CoverageFit,
+    _allowed,
+    _core_distances,
+    _face_neighbours,
+    _laplacian,
+    _log_sum_per_voxel,
+    _proximity,
+    _resolution_frames,
+    _resolve,
+    _splat_corners,
+)
+from .state import (
+    Segment,
+    Segmentation,
+    SegmentationState,
+    _add_segment,
+    _ball,
+    _dilate,
+    _points,
+    _present,
+    _scatter,
+    counts,
+    frame_order,
+    start,
+)
+
+__all__ = [
+    "AMBIGUOUS", "OUTSIDE", "REFINE_CHOICES", "UNASSIGNED", "CoverageFit", "Segment", "Segmentation",
+    "SegmentationConfig", "SegmentationState", "counts", "finish", "fold_frame", "frame_order", "lands_inside",
+    "refine_history", "relabel", "start", "tolerance_table",
+    # private names the tests and tools reach
+    "_add_segment", "_all_frames", "_allowed", "_ball", "_components", "_connected_to", "_consistent_rows",
+    "_core_distances", "_cores", "_dilate", "_discover_segments", "_estimate", "_face_neighbours",
+    "_follow_splits", "_gather_moved", "_lands_well_inside", "_laplacian", "_log_sum_per_voxel",
+    "_neighbour_motions", "_new_segment_minimum", "_own_region", "_place_points", "_points", "_present",
+    "_proximity", "_prune_pointless", "_refine_subvoxel", "_refined", "_refined_here", "_region",
+    "_resolution_frames", "_resolve", "_scatter", "_set_motion", "_splat_corners", "_tie_break",
+    "_unplaced_point_voxels", "_update_masks",
+]

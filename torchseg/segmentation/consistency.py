@@ -1,0 +1,112 @@
+"""The voxel-consistency tests: whether reference hull voxels moved by a segment's motion
+land inside a frame's hull, tolerantly (``tolerance_table``, ``lands_inside``) or well inside
+(``_lands_well_inside``, the tie-break's), and the cached per-(segment, frame) rows of them."""
+
+from __future__ import annotations
+
+import torch
+
+from ..grid import VoxelGrid, nearest_index
+from ..motion import RigidMotion
+from ..scoring import OccupancyTarget
+
+
+def tolerance_table(hull: torch.Tensor, tolerance: int) -> torch.Tensor:
+    """(X + 1, Y + 1, Z + 1) bool: ``table[floor(q) + 1]`` says whether an occupied voxel centre
+    of ``hull`` (X, Y, Z) lies within L-infinity distance < ``tolerance`` voxels of the point q.
+
+    With ``tolerance`` 1 this is "the trilinear sample of the hull is > 0": one of the 8
+    voxel centres around q is occupied. ``tolerance`` 0 is exact nearest-voxel lookup
+    (then ``table[round(q)]``, no padding).
+    """
+    if tolerance <= 0:
+        return hull
+    t = int(tolerance)
+    padded = torch.nn.functional.pad(hull.float()[None, None], (t, t) * 3)
+    return torch.nn.functional.max_pool3d(padded, 2 * t, 1)[0, 0] > 0
+
+
+def lands_inside(points: torch.Tensor, motions: RigidMotion, table: torch.Tensor, grid: VoxelGrid,
+                 tolerance: int = 0, chunk_bytes: int = 256 * 2**20) -> torch.Tensor:
+    """(K, V) bool: whether points (V, 3) moved by motions (K,) land in the hull.
+
+    ``table`` is ``tolerance_table(hull, tolerance)`` of a hull on ``grid``: with tolerance
+    0 the nearest voxel must be occupied, else an occupied voxel centre must lie within
+    L-infinity distance < tolerance voxels. Beyond the grid is outside.
+    """
+    shift = 1 if tolerance > 0 else 0
+    rounding = torch.floor if tolerance > 0 else nearest_index
+    return _gather_moved(table, grid, points, motions, False, rounding, shift, chunk_bytes)
+
+
+def _gather_moved(table, grid, points, motions, fill, rounding, shift, chunk_bytes) -> torch.Tensor:
+    """table[rounding(index of R p + t) + shift] for all K motions and V points, ``fill`` outside."""
+    K, V = motions.batch_shape[0], points.shape[0]
+    out = torch.full((K, V), fill, dtype=table.dtype, device=points.device)
+    if K == 0 or V == 0:
+        return out
+    size = torch.tensor(table.shape, device=points.device)
+    strides = torch.tensor([table.shape[1] * table.shape[2], table.shape[2], 1], device=points.device)
+    flat = table.reshape(-1)
+    q = grid.world_to_index(points)  # (V, 3) continuous index
+    o = grid.origin_tensor(points.device, points.dtype)
+    step = max(1, chunk_bytes // (V * 3 * 4 * 3))
+    for k0 in range(0, K, step):
+        R = motions.R[k0 : k0 + step].to(points.dtype)
+        t = motions.t[k0 : k0 + step].to(points.dtype)
+        # in index units: q' = R q + (R o + t - o) / voxel_size
+        offset = ((R @ o) + t - o) / grid.voxel_size  # (k, 3)
+        idx = (rounding(q @ R.transpose(-1, -2) + offset[:, None, :]) + shift).long()  # (k, V, 3)
+        ok = ((idx >= 0) & (idx < size)).all(-1)
+        lin = (idx.clamp_min(0) * strides).sum(-1).clamp_max(flat.numel() - 1)
+        out[k0 : k0 + step] = torch.where(ok, flat[lin], out[k0 : k0 + step])
+    return out
+
+
+def _consistent_rows(state, config, strict: bool = False) -> torch.Tensor:
+    """(S, T, V) bool: voxel consistency of each segment in each folded frame but the reference.
+
+    strict: the tie-break test (``_lands_well_inside``) instead of the tolerant one.
+    """
+    frames = state.folded[1:]
+    S, V = len(state.segments), state.hull_points.shape[0]
+    out = torch.ones(S, len(frames), V, dtype=torch.bool, device=state.ref_hull.device)
+    todo = [(s, t) for s in range(S) for t in range(len(frames))
+            if (state.segments[s].id, frames[t], strict) not in state.consistency]
+    for t, frame in enumerate(frames):
+        rows = [s for s, tt in todo if tt == t]
+        if rows:
+            motions = RigidMotion.stack([state.segments[s].motions[frame] for s in rows])
+            if strict:
+                inside = _lands_well_inside(state, motions, frame, config)
+            else:
+                inside = lands_inside(state.hull_points, motions, state.targets[frame], state.grid,
+                                      config.tolerance_voxels, config.chunk_bytes)
+            for s, row in zip(rows, inside):
+                state.consistency[(state.segments[s].id, frame, strict)] = row
+        for s in range(S):
+            out[s, t] = state.consistency[(state.segments[s].id, frame, strict)]
+    return out
+
+
+def _lands_well_inside(state, motions: RigidMotion, frame: int, config) -> torch.Tensor:
+    """(K, V) bool: the reference hull voxels that motions (K,) move well inside the frame's hull.
+
+    With the hull fractions of the reference and the frame: the frame's trilinear fraction
+    at the moved centre is at least ``strict_share`` times the voxel's own reference
+    fraction (an interior voxel must land 70 % inside at the default, a voxel the surface
+    cuts less). Without them: the nearest voxel of the frame's hull is occupied.
+    """
+    if frame not in state.occupancy or state.reference_frame not in state.occupancy:
+        return lands_inside(state.hull_points, motions, state.hulls[frame], state.grid, 0, config.chunk_bytes)
+    idx = state.hull_index
+    own = state.occupancy[state.reference_frame][idx[:, 0], idx[:, 1], idx[:, 2]].to(state.hull_points.dtype)
+    points = state.hull_points
+    target = OccupancyTarget.cached(state.occupancy[frame], state.grid.origin, state.grid.voxel_size, points.dtype)
+    K, V = motions.batch_shape[0], points.shape[0]
+    out = torch.zeros(K, V, dtype=torch.bool, device=own.device)
+    step = max(1, config.chunk_bytes // max(1, V * 16 * points.element_size()))  # moved points and samples
+    for k0 in range(0, K, step):  # all motions at once unless the budget says otherwise
+        moved = motions[k0:k0 + step].to(points.device, points.dtype).apply(points)  # (k, V, 3)
+        out[k0:k0 + step] = target.sample(moved.reshape(-1, 3)).reshape(-1, V) >= config.strict_share * own
+    return out

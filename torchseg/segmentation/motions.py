@@ -1,0 +1,165 @@
+"""Each segment's motion per folded frame: estimated from its neighbour frame's
+(``_estimate``), refined against its own voxels, and the whole history refined once after the
+last fold (``refine_history``)."""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+
+from ..errors import TorchsegWarning
+from ..hull import Views
+from ..motion import RigidMotion
+from ..motion_search import (
+    MotionSearchConfig,
+    estimate_motion,
+    refine_motion,
+    refine_subvoxel,
+    region_near_points,
+    score_motion,
+)
+from .config import SegmentationConfig
+from .masks import _update_masks
+from .state import Segment, SegmentationState, _dilate, _points, _present, _scatter
+
+
+def refine_history(state: SegmentationState, config: SegmentationConfig,
+                   motion_config: MotionSearchConfig, views: Views | None = None) -> SegmentationState:
+    """Refine every folded frame's motion against each segment's final own voxels, then the masks.
+
+    A frame folded early was searched on the hull near the points or on a region still
+    shared with a neighbour, and each later fold only adds its own frame: once all frames
+    have shrunk the segments to their own voxels, the motions ``refine_motions`` selects
+    (segments with fewer than 3 points at "auto") are refined against those voxels,
+    each started from itself. With ``views`` (the cameras and every frame's silhouettes)
+    the frames with 1 or 2 points are then refined against hulls carved
+    ``motion.subvoxel_factor`` times finer around the segment (``refine_subvoxel``).
+    Called once, after the last fold.
+    """
+    if config.refine_motions == "never" or len(state.folded) < 2:
+        return state
+    changed = False
+    for seg in state.segments:  # a loop over segments and frames (~10 x ~10); voxels stay batched
+        own = _own_region(state, seg)
+        if own is None or own.shape[0] < config.min_region_voxels:
+            continue
+        for frame in state.folded[1:]:
+            motion, score = _refined(state, seg, frame, seg.motions[frame], own, config, motion_config)
+            if motion is not None:
+                _set_motion(state, seg, frame, motion, score)
+                changed = True
+        if views is not None and motion_config.subvoxel_factor > 1 and seg.points:
+            changed |= _refine_subvoxel(state, seg, own, views, config, motion_config)
+    if changed:
+        _update_masks(state, config)
+    return state
+
+
+def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:
+    """Motion of ``seg`` ref -> frame, started from its motion at the previously folded neighbour."""
+    ref = state.reference_frame
+    target = state.occupancy.get(frame, state.hulls[frame])
+    ref_hull = state.occupancy.get(ref, state.ref_hull)
+    neighbour = frame - 1 if frame > ref else frame + 1
+    init = seg.motions.get(neighbour, seg.motions[ref])
+    region = _region(state, seg, config, motion_config)
+    ref_pts, cur_pts = _points(state, seg, frame)
+    inits = [init] + ([seg.guesses[frame]] if frame in seg.guesses else [])
+    if not seg.points:
+        inits += _neighbour_motions(state, seg, frame)
+    motion, score = estimate_motion(ref_pts, cur_pts, region, target, state.grid,
+                                    init=RigidMotion.stack(inits), config=motion_config, ref_hull=ref_hull)
+    own = _own_region(state, seg)
+    if own is not None and own.shape[0] >= config.min_region_voxels:
+        refined, refined_score = _refined(state, seg, frame, motion, own, config, motion_config)
+        if refined is not None:
+            motion, score = refined, refined_score
+    _set_motion(state, seg, frame, motion, score)
+
+
+def _refine_subvoxel(state, seg: Segment, own: torch.Tensor, views: Views, config, motion_config) -> bool:
+    """``refine_subvoxel`` of the folded frames that ``refine_motions`` selects and where 1 or 2 of the segment's
+    points are present (the others it leaves as they are); whether there were any."""
+    ref = state.reference_frame
+    frames = [f for f in state.folded[1:] if _refined_here(state, seg, f, config) and 1 <= _present(state, seg, f) <= 2]
+    if not frames:
+        return False
+    F = state.tracks.points.shape[0]
+    known = seg.motions[ref]
+    motions = RigidMotion.stack([seg.motions.get(f, known) for f in range(F)])
+    points = state.tracks.points[:, list(seg.points)]
+    refined = refine_subvoxel(own, motions, views, state.grid, ref, motion_config, points[ref], points, frames)
+    refined = refined.to(device=known.device, dtype=known.dtype)
+    target_of = {f: state.occupancy.get(f, state.hulls[f]) for f in frames}
+    ref_hull = state.occupancy.get(ref, state.ref_hull)
+    for f in frames:
+        _set_motion(state, seg, f, refined[f],
+                    score_motion(own, target_of[f], state.grid, refined[f], motion_config, ref_hull))
+    return True
+
+
+def _refined_here(state, seg: Segment, frame: int, config) -> bool:
+    """Whether ``refine_motions`` refines the segment's motion at ``frame`` (by its points present there)."""
+    return config.refine_motions == "always" or (config.refine_motions == "auto" and _present(state, seg, frame) < 3)
+
+
+def _refined(state, seg: Segment, frame: int, motion: RigidMotion, own: torch.Tensor, config, motion_config):
+    """``motion`` refined against the voxels ``own``, with its score; (None, None) where not refined
+    (``refine_motions``: "never", or "auto" with 3 or more points present in the frame)."""
+    if not _refined_here(state, seg, frame, config):
+        return None, None
+    ref_pts, cur_pts = _points(state, seg, frame)
+    ref = state.reference_frame
+    return refine_motion(own, state.occupancy.get(frame, state.hulls[frame]), state.grid, motion,
+                         config=motion_config, ref_hull=state.occupancy.get(ref, state.ref_hull),
+                         ref_points=ref_pts, cur_points=cur_pts)
+
+
+def _set_motion(state, seg: Segment, frame: int, motion: RigidMotion, score) -> None:
+    seg.motions[frame] = motion
+    seg.scores[frame] = float(score)
+    for strict in (False, True):  # the consistency rows of the old motion
+        state.consistency.pop((seg.id, frame, strict), None)
+
+
+def _region(state, seg: Segment, config, motion_config) -> torch.Tensor:
+    """Reference voxels that score a segment's motions: its own voxels, else the hull near its points."""
+    own = _own_region(state, seg)
+    if own is not None and own.shape[0] >= config.min_region_voxels:
+        return own
+    if seg.points:
+        pts = state.tracks.points[state.reference_frame, list(seg.points)]
+        near = region_near_points(state.hull_points, pts, motion_config.region_radius)
+        if int(near.sum()) > 0:
+            return state.hull_points[near]
+    if seg.origin is not None:
+        return state.hull_points[seg.origin]
+    warnings.warn(f"segmentation: segment {seg.id} has no voxels of its own, no point on the hull and no origin "
+                  "region; its motion is scored against the whole hull", TorchsegWarning, stacklevel=2)
+    return state.hull_points
+
+
+def _own_region(state, seg: Segment) -> torch.Tensor | None:
+    """World centres of the voxels only this segment claims, or None before any fold."""
+    if len(state.folded) < 2:
+        return None
+    row = [s.id for s in state.segments].index(seg.id)
+    own = state.masks[row] & (state.claims == 1)
+    return state.hull_points[own]
+
+
+def _neighbour_motions(state, seg: Segment, frame: int) -> list[RigidMotion]:
+    """Motions at ``frame`` of the segments touching a point-less segment's region (0-point search starts)."""
+    if seg.origin is None:
+        return []
+    vol = torch.zeros(state.grid.shape, dtype=torch.bool, device=seg.origin.device)
+    _scatter(vol, state.hull_index, seg.origin)
+    near = _dilate(vol, 1)[tuple(state.hull_index.unbind(1))]
+    out = []
+    touching = (state.masks & near).sum(1)
+    for row in touching.argsort(descending=True).tolist():
+        other = state.segments[row]
+        if other is not seg and touching[row] > 0 and frame in other.motions:
+            out.append(other.motions[frame])
+    return out[:3]

@@ -1,0 +1,247 @@
+"""The final resolution: every reference hull voxel given to the segment under which the
+segments, moved by their motions, best rebuild every folded frame's hull (``_resolve``; the
+coverage term ``CoverageFit`` and its trilinear splat, the smoothness and proximity terms)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..grid import VoxelGrid
+from ..motion import RigidMotion
+from .consistency import _consistent_rows
+from .masks import _cores
+
+
+def _resolve(state, config) -> tuple[torch.Tensor, torch.Tensor]:
+    """(V,) the segment index of every reference hull voxel, and (V,) the confidence of it.
+
+    Rigid motions preserve volume: under the right assignment the segments, moved by their
+    motions, rebuild every folded frame's hull once over. Each voxel gets a soft assignment
+    q (S, V) over the segments allowed to take it (``_allowed``), minimising the convex
+
+        E(q) = 1/(2T) sum_k |D_k(q) - H_k|^2  +  smoothness/2 sum_(u~v) |q_u - q_v|^2
+               +  proximity sum_(s,v) q_sv max(0, g_sv - min_s' g_s'v - margin)
+
+    where D_k is the trilinear splat of every voxel, weighted by q, moved by its segments'
+    motions to frame k, H_k the frame-k hull, and u~v face neighbours in the hull. A voxel
+    given to the wrong segment lands where another segment already is and leaves a hole
+    where it belongs, in every frame where the motions differ; near a joint, where both
+    motions put it in the same place, the data term is flat and the smoothness term
+    extends the decided regions. The proximity term (g: the distance in voxels from a voxel to
+    each segment's core, ``_core_distances``) settles what neither decides: where a joint turns
+    about a segment's own axis or a symmetric part, the motions put a voxel in the same place
+    under either segment in every frame, and it goes to the nearer segment. Minimised by
+    exponentiated gradient from the uniform assignment; confidence is the margin of the top
+    q over the runner-up.
+    """
+    S, V = len(state.segments), state.hull_points.shape[0]
+    dev = state.ref_hull.device
+    if S <= 1:
+        return torch.zeros(V, dtype=torch.long, device=dev), torch.full((V,), float(S), device=dev)
+    allowed = _allowed(state, config)
+    frames = _resolution_frames(state)
+    pairs = allowed.nonzero()  # (P, 2): segment, voxel
+    seg_of, vox_of = pairs[:, 0], pairs[:, 1]
+    log_q = -torch.log(allowed.sum(0).to(state.hull_points.dtype))[vox_of]
+    coverage = None
+    if frames:
+        mass = None
+        if config.resolution_fractions and all(f in state.occupancy for f in [state.reference_frame, *frames]):
+            # each voxel's share inside the hull is the mass it carries and the mass each frame holds
+            hulls = torch.stack([state.occupancy[f] for f in frames])
+            idx = state.hull_index
+            mass = state.occupancy[state.reference_frame][idx[:, 0], idx[:, 1], idx[:, 2]].to(state.hull_points.dtype)
+        else:
+            hulls = torch.stack([state.hulls[f] for f in frames])
+        motions = RigidMotion.stack([RigidMotion.stack([seg.motions[f] for f in frames]) for seg in state.segments])
+        single = (allowed.sum(0) == 1)[vox_of]  # pairs whose weight stays 1
+        coverage = CoverageFit(state.hull_points, motions, hulls, state.grid, seg_of, vox_of, config.chunk_bytes,
+                               fixed=single, mass=mass)
+    neighbours = _face_neighbours(state)
+    proximity = None
+    if config.resolution_proximity:
+        proximity = _proximity(state, config, seg_of, vox_of)
+    for _ in range(config.resolution_iterations):
+        q = log_q.exp()
+        grad = coverage.gradient(q) if coverage is not None else torch.zeros_like(q)
+        if proximity is not None:
+            grad = grad + proximity
+        if config.resolution_smoothness:
+            dense = torch.zeros(S, V, dtype=q.dtype, device=dev).index_put_((seg_of, vox_of), q)
+            grad += config.resolution_smoothness * _laplacian(dense, neighbours)[seg_of, vox_of]
+        log_q = log_q - config.resolution_step * grad
+        log_q = log_q - _log_sum_per_voxel(log_q, vox_of, V)
+    q = torch.zeros(S, V, dtype=log_q.dtype, device=dev).index_put_((seg_of, vox_of), log_q.exp())
+    top = torch.topk(q, k=2, dim=0)
+    return top.indices[0], (top.values[0] - top.values[1]).clamp(0, 1)
+
+
+def _proximity(state, config, seg_of: torch.Tensor, vox_of: torch.Tensor) -> torch.Tensor:
+    """(P,) the proximity term's gradient of each (segment, voxel) pair: ``resolution_proximity`` times
+    how much farther (voxels) that segment's core is than the nearest allowed core, less the dead zone
+    ``resolution_proximity_margin`` (near a joint both cores are about as far: the motions decide there)."""
+    V = state.hull_points.shape[0]
+    g = _core_distances(state, config)[seg_of, vox_of]  # (P,)
+    nearest = torch.full((V,), math.inf, dtype=g.dtype, device=g.device).scatter_reduce(0, vox_of, g, "amin")
+    return config.resolution_proximity * (g - nearest[vox_of] - config.resolution_proximity_margin).clamp_min(0)
+
+
+def _core_distances(state, config, chunk: int = 4096) -> torch.Tensor:
+    """(S, V): Euclidean distance (voxels) from every reference hull voxel to each segment's core."""
+    core = _cores(state, config)
+    pts = state.hull_points
+    out = torch.full(core.shape, math.inf, dtype=pts.dtype, device=pts.device)
+    for s in range(core.shape[0]):  # a loop over segments (S ~ 10); voxels stay batched
+        c = pts[core[s]]
+        if c.shape[0]:
+            out[s] = torch.cat([torch.cdist(p, c).min(1).values for p in pts.split(chunk)])
+    return out.clamp_max(1e3 * state.grid.voxel_size) / state.grid.voxel_size
+
+
+def _allowed(state, config) -> torch.Tensor:
+    """(S, V) bool: the segments a voxel may be resolved to: those whose mask claims it, or,
+    for a voxel no mask claims, the segments it lands in the hull with in most folded frames."""
+    allowed = state.masks.clone()
+    free = state.claims == 0
+    if bool(free.any()):
+        if len(state.folded) > 1:
+            rows = _consistent_rows(state, config)[:, :, free].float().mean(1)  # (S, V free)
+            allowed[:, free] = rows >= rows.max(0).values - 1e-6
+        else:
+            allowed[:, free] = True
+    return allowed
+
+
+def _resolution_frames(state) -> list[int]:
+    """The folded frames the resolution fits: those where no segment's motion was rejected (all if none)."""
+    frames = state.folded[1:]
+    good = [f for f in frames if not any(f in seg.skipped for seg in state.segments)]
+    return good or frames
+
+
+class CoverageFit:
+    """The coverage term of the resolution: ``1/(2T) sum_k |D_k - H_k|^2`` and its gradient in q.
+
+    points (V, 3) reference voxel centres; motions (S, T) frame_k_from_ref; hulls (T, X, Y,
+    Z) bool on ``grid``; the P assignment pairs give voxel[p] to segment[p]. D_k is the
+    trilinear splat (the adjoint of trilinear sampling, voxel centres on the integer
+    indices) of every pair's moved point weighted by q (P,); mass splatted beyond the grid
+    counts as over-covering, with a residual of 1. The splat corners are computed once and
+    kept when they fit ``chunk_bytes``, else recomputed chunk by chunk at each call.
+
+    fixed (P,) bool, optional: pairs whose weight stays 1 (a voxel only one segment may
+    take). Their splat is taken off the targets once, so each call splats and gathers only
+    the other pairs; their gradient entries are 0.
+    """
+
+    PAIR_BYTES = 512  # corner indices, weights and their intermediates per pair
+
+    def __init__(self, points: torch.Tensor, motions: RigidMotion, hulls: torch.Tensor, grid: VoxelGrid,
+                 segment: torch.Tensor, voxel: torch.Tensor, chunk_bytes: int = 256 * 2**20,
+                 fixed: torch.Tensor | None = None, mass: torch.Tensor | None = None):
+        self.points, self.motions, self.grid = points, motions, grid
+        self.mass = mass
+        self.free = None if fixed is None else (~fixed).nonzero()[:, 0]
+        self.cells = hulls[0].numel()
+        T = hulls.shape[0]
+        # the hull of each frame, with one cell more for everything beyond the grid
+        self.targets = torch.cat([hulls.reshape(T, -1), hulls.new_zeros(T, 1)], 1).to(points.dtype)
+        self.frames = T
+        step = max(1, chunk_bytes // self.PAIR_BYTES)
+        if fixed is not None:  # the fixed pairs' coverage, taken off the targets once
+            self.segment, self.voxel = segment[fixed], voxel[fixed]
+            for t in range(T):
+                for c in torch.arange(self.segment.shape[0], device=segment.device).split(step):
+                    lin, w = self._corners(t, c)
+                    self.targets[t].index_add_(0, lin.reshape(-1), -w.reshape(-1))
+            segment, voxel = segment[self.free], voxel[self.free]
+        self.segment, self.voxel = segment, voxel
+        self.chunks = torch.arange(segment.shape[0], device=segment.device).split(step)
+        kept = segment.shape[0] * T * 8 * 2 * (8 + points.element_size()) <= chunk_bytes
+        self._kept = [self._compact(t) for t in range(T)] if kept else None
+
+    def _corners(self, t: int, chunk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        R = self.motions.R[:, t].to(self.points.dtype)
+        off = self.motions.t[:, t].to(self.points.dtype)
+        lin, w = _splat_corners(self.points, R, off, self.grid, self.segment[chunk], self.voxel[chunk], self.cells)
+        return lin, (w if self.mass is None else w * self.mass[self.voxel[chunk]][:, None])
+
+    def _compact(self, t: int):
+        """Frame t over only the cells the pairs reach: (target (U,), beyond (U,) bool, [(index, w)] per chunk)."""
+        corners = [self._corners(t, c) for c in self.chunks]
+        cells, inverse = torch.unique(torch.cat([lin.reshape(-1) for lin, _ in corners]), return_inverse=True)
+        sizes = [lin.numel() for lin, _ in corners]
+        local = [(i.reshape(-1, 8), w) for i, (_, w) in zip(inverse.split(sizes), corners)]
+        return self.targets[t, cells], cells == self.cells, local
+
+    def _whole(self, t: int):
+        """Frame t over the whole grid, its corners recomputed chunk by chunk as they are read."""
+        beyond = torch.arange(self.cells + 1, device=self.targets.device) == self.cells
+        return self.targets[t], beyond, (self._corners(t, c) for c in self.chunks)
+
+    def gradient(self, q: torch.Tensor) -> torch.Tensor:
+        """(P,) the gradient of the coverage term at the assignment weights q (P,)."""
+        if self.free is not None:
+            out = torch.zeros_like(q)
+            out[self.free] = self._gradient(q[self.free])
+            return out
+        return self._gradient(q)
+
+    def _gradient(self, q: torch.Tensor) -> torch.Tensor:
+        grad = torch.zeros_like(q)
+        for t in range(self.frames):  # a loop over frames; pairs are batched in chunks
+            target, beyond, corners = self._kept[t] if self._kept is not None else self._whole(t)
+            cover = torch.zeros_like(target)
+            for (lin, w), c in zip(corners, self.chunks):
+                cover.index_add_(0, lin.reshape(-1), (w * q[c, None]).reshape(-1))
+            residual = torch.where(beyond, 1.0, cover - target)
+            if self._kept is None:  # the generator is spent: recompute the corners for the gather
+                corners = (self._corners(t, c) for c in self.chunks)
+            for (lin, w), c in zip(corners, self.chunks):
+                grad[c] += (residual[lin] * w).sum(1)
+        return grad / self.frames
+
+
+def _splat_corners(points, R, t, grid: VoxelGrid, segment, voxel, beyond: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(P, 8) flat grid indices (``beyond`` where off the grid) and trilinear weights of moved points."""
+    x = (R[segment] @ points[voxel][..., None])[..., 0] + t[segment]
+    q = grid.world_to_index(x)
+    base = torch.floor(q)
+    frac = q - base
+    bits = torch.tensor([[(c >> 2) & 1, (c >> 1) & 1, c & 1] for c in range(8)], device=q.device)
+    idx = base.long()[:, None, :] + bits  # (P, 8, 3)
+    w = torch.where(bits.bool(), frac[:, None, :], 1 - frac[:, None, :]).prod(-1)
+    size = torch.tensor(grid.shape, device=q.device)
+    inside = ((idx >= 0) & (idx < size)).all(-1)
+    lin = (idx[..., 0] * size[1] + idx[..., 1]) * size[2] + idx[..., 2]
+    return torch.where(inside, lin, beyond), w
+
+
+def _face_neighbours(state) -> torch.Tensor:
+    """(V, 6) index of each hull voxel's face neighbour in the hull, -1 where there is none."""
+    idx = state.hull_index
+    lookup = torch.full(state.grid.shape, -1, dtype=torch.long, device=idx.device)
+    lookup[idx[:, 0], idx[:, 1], idx[:, 2]] = torch.arange(idx.shape[0], device=idx.device)
+    size = torch.tensor(state.grid.shape, device=idx.device)
+    steps = torch.tensor([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], device=idx.device)
+    j = idx[:, None, :] + steps  # (V, 6, 3)
+    inside = ((j >= 0) & (j < size)).all(-1)
+    j = torch.where(inside[..., None], j, 0)
+    return torch.where(inside, lookup[j[..., 0], j[..., 1], j[..., 2]], -1)
+
+
+def _laplacian(q: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+    """(S, V): sum over each voxel's hull neighbours u of q_v - q_u (the gradient of the smoothness term)."""
+    has = neighbours >= 0
+    around = torch.where(has, q[:, neighbours.clamp_min(0)], 0.0).sum(-1)  # (S, V)
+    return has.sum(1) * q - around
+
+
+def _log_sum_per_voxel(log_q: torch.Tensor, voxel: torch.Tensor, V: int) -> torch.Tensor:
+    """(P,) log of the sum of exp(log_q) over each pair's voxel."""
+    top = torch.full((V,), -math.inf, dtype=log_q.dtype, device=log_q.device)
+    top = top.scatter_reduce(0, voxel, log_q, "amax")
+    total = torch.zeros(V, dtype=log_q.dtype, device=log_q.device).index_add_(0, voxel, (log_q - top[voxel]).exp())
+    return (top + total.log())[voxel]

@@ -30,19 +30,30 @@ Inputs are checked where they enter (``score_rigid_motions``, ``OccupancyTarget`
 ``ScoredRegion``), each with at most one host sync; ``ScoredRegion.score``, the searches'
 hot path, trusts its candidates and never waits on the device: its bounds and strides are
 built once per target, and an empty region's zero score is a ``torch.where``.
+
+The fused kernel lives in ``scoring_compiled``, the regions' input preparation and checks in
+``scoring_inputs``; their names are importable from here as before.
 """
 
 from __future__ import annotations
 
 import math
-import warnings
 import weakref
 
 import torch
 import torch.nn.functional as F
 
-from .errors import ConfigError, ShapeError, TorchsegWarning, check_all_finite, check_finite, check_shape
+from .errors import ConfigError, ShapeError, check_all_finite, check_finite, check_shape
 from .grid import HALF, nearest_index
+from .scoring_compiled import (  # noqa: F401  (the names as before the split)
+    _COMPILED_CANDIDATES,
+    _PAD_POINTS,
+    _compiled,
+    _compiled_available,
+    _nearest_compiled,
+    _nearest_kernel,
+)
+from .scoring_inputs import _check_region, _padded_regions
 
 MODES = ("nearest", "trilinear")
 BACKENDS = ("eager", "compiled")
@@ -54,10 +65,6 @@ DEFAULT_BLOCK_EVALUATIONS = 1 << 16
 
 # bytes of autograd-visible intermediates per evaluation of the trilinear path
 _TRILINEAR_BYTES = 64
-# the compiled kernel is traced with V and the candidate count as dynamic sizes; padding
-# both keeps them away from the sizes 0 and 1 that torch.compile specialises on
-_PAD_POINTS = 16
-_COMPILED_CANDIDATES = 64
 
 
 def score_rigid_motions(
@@ -408,132 +415,3 @@ def _score_regions(points, R, t, occupancy, origin, voxel_size, mode, weights, v
     if Val is not None:
         scores = 1 - scores
     return scores * (total > 0)
-
-
-def _padded_regions(points, weights, values, mask):
-    """Regions as points (B, V, 3) zero where padded, valid (B, V), weights (B, V) zero where padded, values."""
-    if isinstance(points, (list, tuple)):
-        if mask is not None:
-            raise ShapeError("mask: not with a list of regions (each tensor holds its valid points), got a mask")
-        for b, p in enumerate(points):
-            check_shape(f"points[{b}]", p, ("V", 3))
-        if not points:
-            raise ShapeError("points: expected at least one region, got an empty list")
-        dtype, device = points[0].dtype, points[0].device
-        V = max(p.shape[0] for p in points)
-        P = torch.zeros(len(points), V, 3, dtype=dtype, device=device)
-        valid = torch.zeros(len(points), V, dtype=torch.bool, device=device)
-        for b, p in enumerate(points):
-            P[b, :p.shape[0]] = p.to(device=device, dtype=dtype)
-            valid[b, :p.shape[0]] = True
-        extras = []
-        for name, given in (("weights", weights), ("values", values)):
-            if given is None:
-                extras.append(None)
-                continue
-            if not isinstance(given, (list, tuple)) or len(given) != len(points):
-                raise ShapeError(f"{name}: expected a list of {len(points)} tensors (V_b,) with a list of regions, "
-                                 f"got {type(given).__name__}")
-            padded = torch.zeros(len(points), V, dtype=dtype, device=device)
-            for b, (g, p) in enumerate(zip(given, points)):
-                check_shape(f"{name}[{b}]", g, (p.shape[0],))
-                padded[b, :p.shape[0]] = g.to(device=device, dtype=dtype)
-            extras.append(padded)
-        weights, values = extras
-    else:
-        check_shape("points", points, ("B", "V", 3))
-        B, V = points.shape[:2]
-        if mask is None:
-            valid = torch.ones(B, V, dtype=torch.bool, device=points.device)
-        else:
-            check_shape("mask", mask, (B, V))
-            if mask.dtype != torch.bool:
-                raise ShapeError(f"mask: expected dtype bool, got {mask.dtype}")
-            valid = mask.to(points.device)
-        P = torch.where(valid[..., None], points, 0)
-        for name, given in (("weights", weights), ("values", values)):
-            if given is not None:
-                check_shape(name, given, (B, V))
-        weights = None if weights is None else torch.where(valid, weights.to(P), 0)
-        values = None if values is None else torch.where(valid, values.to(P), 0)
-    if not P.is_floating_point():
-        raise ShapeError(f"points: expected a floating dtype, got {P.dtype}")
-    W = valid.to(P.dtype) if weights is None else weights * valid
-    _check_region(P, W, values)
-    return P, valid, W, values
-
-
-def _check_region(p: torch.Tensor, w: torch.Tensor | None, values: torch.Tensor | None) -> None:
-    """Finite points, finite weights >= 0, values in [0, 1] (each when given): one host sync when all hold."""
-    flags = [torch.isfinite(p).all()]
-    if w is not None:
-        flags += [torch.isfinite(w).all(), (w >= 0).all()]
-    if values is not None:
-        flags += [torch.isfinite(values).all(), ((values >= 0) & (values <= 1)).all()]
-    if bool(torch.stack(flags).all()):
-        return
-    check_finite("points", p)
-    if w is not None:
-        check_finite("weights", w)
-        if bool((w < 0).any()):
-            raise ShapeError(f"weights: expected non-negative values, got minimum {float(w.min())}")
-    if values is not None:
-        check_finite("values", values)
-        raise ShapeError(f"values: expected values in [0, 1], got range [{float(values.min())}, "
-                         f"{float(values.max())}]")
-
-
-def _nearest_kernel(A, D, w, v, table, hi, strides):
-    # A (c, 12) affine rows, D (3, V) centred voxel-unit points, w (V,) unit weights, v (V,)
-    # values or None, hi (3,) clamp bounds, strides (3,) int32: one fused loop under torch.compile
-    dx, dy, dz = D[0], D[1], D[2]
-    a = A.unsqueeze(-1)
-    x = (a[:, 0] * dx + a[:, 1] * dy + a[:, 2] * dz + a[:, 3]).clamp_min(0)
-    y = (a[:, 4] * dx + a[:, 5] * dy + a[:, 6] * dz + a[:, 7]).clamp_min(0)
-    z = (a[:, 8] * dx + a[:, 9] * dy + a[:, 10] * dz + a[:, 11]).clamp_min(0)
-    i = torch.minimum(x, hi[0]).to(torch.int32)
-    j = torch.minimum(y, hi[1]).to(torch.int32)
-    k = torch.minimum(z, hi[2]).to(torch.int32)
-    flat = i * strides[0] + j * strides[1] + k
-    # a float64 sum: V ~ 1e5 float32 terms summed in sequence would lose ~1e-5
-    if v is None:
-        return (table[flat] * w).sum(-1, dtype=torch.float64).to(A.dtype)
-    return (1 - ((table[flat] - v).square() * w).sum(-1, dtype=torch.float64)).to(A.dtype)
-
-
-_compiled = {"fn": None, "failed": False}
-
-
-def _compiled_available() -> bool:
-    return not _compiled["failed"] and hasattr(torch, "compile")
-
-
-def _nearest_compiled(region: ScoredRegion, A: torch.Tensor) -> torch.Tensor | None:
-    """The fused kernel over fixed-size candidate chunks; None (and eager from then on) if compiling fails."""
-    tg = region.target
-    V = region.count
-    Vp = -(-max(V, 2) // _PAD_POINTS) * _PAD_POINTS
-    D = torch.zeros(3, Vp, device=tg.device, dtype=tg.dtype)
-    D[:, :V] = region.homogeneous[:3]
-    w = torch.zeros(Vp, device=tg.device, dtype=tg.dtype)
-    w[:V] = region.unit_weights  # padded points weigh nothing
-    v = None
-    if region.values is not None:
-        v = torch.zeros(Vp, device=tg.device, dtype=tg.dtype)
-        v[:V] = region.values
-    hi, strides = tg.upper, tg.int_strides
-    K = A.shape[0]
-    c = _COMPILED_CANDIDATES
-    Kp = -(-K // c) * c
-    Ap = torch.cat([A.reshape(K, 12), A[:1].reshape(1, 12).expand(Kp - K, 12)])
-    if _compiled["fn"] is None:
-        _compiled["fn"] = torch.compile(_nearest_kernel, dynamic=True)
-    try:
-        # a fresh tensor per chunk: torch.compile specialises on storage offsets
-        out = [_compiled["fn"](Ap[s:s + c].clone(), D, w, v, tg.table, hi, strides) for s in range(0, Kp, c)]
-    except Exception as error:  # noqa: BLE001 - any compiler failure falls back to eager
-        _compiled["failed"] = True
-        warnings.warn(f"score_rigid_motions: torch.compile failed ({error!r}); the eager backend scores from now on "
-                      "(same scores, slower)", TorchsegWarning, stacklevel=3)
-        return None
-    return torch.cat(out)[:K]

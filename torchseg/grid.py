@@ -7,6 +7,9 @@ with an occupancy tensor (X, Y, Z) bool on some device.
 The voxel a point lands in is the one whose cell ``[i - 1/2, i + 1/2)`` (per axis, in
 voxel units) holds it: index ``floor(x + 1/2)``, halves round up (``nearest_index``,
 ``VoxelGrid.voxel_of``). The scorer and the segmentation's voxel tests share this rule.
+
+``dilate`` is the one dilation of voxel masks (the hull's surface band, the motion search's
+shell and deep interior, the segmentation's neighbours of a region).
 """
 
 from __future__ import annotations
@@ -29,6 +32,28 @@ def nearest_index(index: torch.Tensor) -> torch.Tensor:
     ``[i - 1/2, i + 1/2)`` lands in voxel i. Not clamped to any grid.
     """
     return torch.floor(index + HALF)
+
+
+def dilate(mask: torch.Tensor, radius: float, ball: bool = False) -> torch.Tensor:
+    """(..., X, Y, Z) bool: the voxels within ``radius`` voxels of a voxel of ``mask`` (..., X, Y, Z) bool.
+
+    Distance in L-infinity (the (2r + 1)^3 cube around each voxel, r = ``floor(radius)``), or
+    with ``ball`` Euclidean (the voxels of the cube within ``radius`` of its centre). Beyond
+    the volume is empty; ``radius`` below 1 leaves ``mask`` as it is. An erosion is
+    ``~dilate(~mask, r)`` (beyond the volume then counts as inside).
+    """
+    r = int(math.floor(radius + 1e-9))
+    if r < 1:
+        return mask
+    volume = mask.reshape(-1, 1, *mask.shape[-3:]).to(torch.float32)
+    if ball:
+        ax = torch.arange(-r, r + 1, device=mask.device, dtype=torch.float32)
+        d2 = ax[:, None, None] ** 2 + ax[None, :, None] ** 2 + ax[None, None, :] ** 2
+        kernel = (d2 <= radius * radius + 1e-6).to(torch.float32)
+        grown = torch.nn.functional.conv3d(volume, kernel[None, None], padding=r) > 0.5
+    else:
+        grown = torch.nn.functional.max_pool3d(volume, 2 * r + 1, 1, r) > 0
+    return grown.reshape(mask.shape)
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ from .errors import (
     check_number,
     check_shape,
 )
-from .grid import VoxelGrid
+from .grid import VoxelGrid, dilate
 from .scene import Scene
 
 #: Valid values of ``HullConfig.outside_image``.
@@ -241,9 +241,9 @@ def occupancy_fractions(cameras: Cameras, silhouettes: torch.Tensor, grid: Voxel
     for frames in batches:
         Fb = frames.stop - frames.start
         if hulls is not None:
-            h = hulls[frames, None].float()
-            inner = -torch.nn.functional.max_pool3d(-h, 3, 1, 1) > 0
-            outer = torch.nn.functional.max_pool3d(h, 3, 1, 1) > 0
+            h = hulls[frames].float()
+            inner = ~dilate(h <= 0, 1)  # every voxel within one voxel occupied
+            outer = dilate(h > 0, 1)
             out[frames] = h.reshape(Fb, -1)
             undecided = (outer & ~inner).any(0).reshape(-1)
         else:

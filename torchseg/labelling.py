@@ -181,10 +181,7 @@ def components_touching(labels: torch.Tensor, seeds: torch.Tensor) -> torch.Tens
             raise ShapeError(f"seeds: expected indices inside {tuple(labels.shape)}, got {bad}")
         seed_labels = labels[tuple(seeds.unbind(1))]
     n = int(labels.max()) if labels.numel() else 0
-    chosen = torch.zeros(n + 1, dtype=torch.bool, device=labels.device)
-    chosen[seed_labels] = True
-    chosen[0] = False
-    return chosen[labels]
+    return components_with(labels, seed_labels, n)
 
 
 def component_sizes(labels: torch.Tensor, n: int) -> torch.Tensor:
@@ -198,7 +195,21 @@ def component_sizes(labels: torch.Tensor, n: int) -> torch.Tensor:
     flat = labels.reshape(-1)
     if flat.numel() and (int(flat.min()) < 0 or int(flat.max()) > n):
         raise ShapeError(f"labels: expected values in 0..{n}, got {int(flat.min())}..{int(flat.max())}")
-    return torch.bincount(flat, minlength=n + 1)
+    return label_counts(flat, n)
+
+
+def components_with(labels: torch.Tensor, seed_labels: torch.Tensor, n: int) -> torch.Tensor:
+    """``components_touching`` unchecked, for callers that know their labels: True (labels' shape) on every
+    voxel whose label 1..n is among ``seed_labels`` (any shape, values in 0..n; the background 0 never)."""
+    chosen = torch.zeros(n + 1, dtype=torch.bool, device=labels.device)
+    chosen[seed_labels] = True
+    chosen[0] = False
+    return chosen[labels]
+
+
+def label_counts(labels: torch.Tensor, n: int) -> torch.Tensor:
+    """``component_sizes`` unchecked: (n + 1,) int64 voxel count of every label 0..n of ``labels`` (any shape)."""
+    return torch.bincount(labels.reshape(-1), minlength=n + 1)
 
 
 def _zeros(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> torch.Tensor:

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import ConfigError, ShapeError, check_all_finite, check_finite, check_shape
-from ..grid import VoxelGrid
+from ..grid import VoxelGrid, dilate
 from ..motion import RigidMotion
 from ..scoring import OccupancyTarget
 from .config import MotionSearchConfig
@@ -171,7 +171,7 @@ def _band(region, grid: VoxelGrid, ref_hull, config: MotionSearchConfig, weights
     x0, y0, z0, x1, y1, z1 = torch.cat([lo, hi]).tolist()  # one sync for the box
     mask = torch.zeros((x1 - x0, y1 - y0, z1 - z0), dtype=torch.bool, device=device)
     mask[(idx - lo).unbind(-1)] = True
-    grown = F.max_pool3d(mask[None, None].to(dtype), 2 * r + 1, 1, r)[0, 0] > 0
+    grown = dilate(mask, r)
     shell = grown & ~mask & ~occupied[x0:x1, y0:y1, z0:z1]
     shell_idx = shell.nonzero() + lo
     shell_points = grid.index_to_world(shell_idx.to(dtype))

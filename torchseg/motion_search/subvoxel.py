@@ -5,10 +5,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
 
 from ..errors import ShapeError, check_finite, check_shape
-from ..grid import VoxelGrid
+from ..grid import VoxelGrid, dilate
 from ..hull import Views
 from ..motion import RigidMotion
 from .config import MotionSearchConfig
@@ -93,8 +92,7 @@ def _subvoxel_band(region, views: Views, grid: VoxelGrid, reference_frame: int, 
     box, occupancy = views.carve_box(reference_frame, grid, torch.floor(index.min(0).values).long() - 2,
                                      torch.ceil(index.max(0).values).long() + 3, factor)
     # deep inside: every fine voxel within one grid voxel is occupied, so a local move leaves the point inside
-    empty = (~occupancy).to(region.dtype)[None, None]
-    deep = F.max_pool3d(empty, 2 * factor + 1, 1, factor)[0, 0] == 0
+    deep = ~dilate(~occupancy, factor)
     size = torch.tensor(box.shape, device=region.device)
 
     def at(volume, p):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import torch
 
 from ..errors import ShapeError, check_shape
+from ..frame_order import frame_order, towards_reference
 from ..grid import VoxelGrid
 from ..hull import Views
 from ..motion import RigidMotion
@@ -70,26 +71,25 @@ def track_motions(
     keep = torch.ones(region.shape[0], dtype=torch.bool, device=region.device)
     # without points the region alone carries the motion: shrinking it to fit a wrong motion would lock that in
     tracked = config.track_region and region.shape[0] > 0 and ref_points.shape[0] > 0
-    for order in (range(reference_frame + 1, F), range(reference_frame - 1, -1, -1)):
-        step = 1 if order.step > 0 else -1
-        for k in order:
-            prev = motions[k - step]
-            inits = [prev]
-            before = k - 2 * step
-            if 0 <= before < F and motions[before] is not None:
-                # constant velocity: (k-1 from k-2) applied once more to k-1
-                inits.append(prev.compose(motions[before].inverse()).compose(prev))
-            if guesses is not None:
-                inits.append(guesses[k].to(device=prev.device, dtype=prev.dtype))
-            motion, score = estimate_motion(ref_points, points[k], region[keep], targets[k], grid,
-                                            RigidMotion.stack(inits), config, ref_hull)
-            motions[k] = motion
-            scores[k] = score
-            if tracked:
-                target = OccupancyTarget(targets[k], grid.origin_tensor(region.device, dtype), grid.voxel_size, dtype)
-                inside = target.sample(motion.apply(region)) >= 0.5
-                if int((keep & inside).sum()) >= 0.3 * int(keep.sum()):
-                    keep &= inside
+    for k in frame_order(F, reference_frame):
+        neighbour = towards_reference(k, reference_frame)
+        prev = motions[neighbour]
+        inits = [prev]
+        before = 2 * neighbour - k  # one frame further towards the reference (or past it)
+        if 0 <= before < F and motions[before] is not None:
+            # constant velocity: (k-1 from k-2) applied once more to k-1
+            inits.append(prev.compose(motions[before].inverse()).compose(prev))
+        if guesses is not None:
+            inits.append(guesses[k].to(device=prev.device, dtype=prev.dtype))
+        motion, score = estimate_motion(ref_points, points[k], region[keep], targets[k], grid,
+                                        RigidMotion.stack(inits), config, ref_hull)
+        motions[k] = motion
+        scores[k] = score
+        if tracked:
+            target = OccupancyTarget(targets[k], grid.origin_tensor(region.device, dtype), grid.voxel_size, dtype)
+            inside = target.sample(motion.apply(region)) >= 0.5
+            if int((keep & inside).sum()) >= 0.3 * int(keep.sum()):
+                keep &= inside
     if tracked and not bool(keep.all()):
         for k in range(F):
             if k != reference_frame:

@@ -25,7 +25,7 @@ Layout, one concept a module; each imports only those above it in this list:
 
 - ``config``: ``SegmentationConfig``, ``REFINE_CHOICES``, the label values
 - ``state``: ``Segment``, ``SegmentationState`` (``start``, ``counts``), the result ``Segmentation``,
-  ``frame_order``, the shared voxel helpers                                      (config)
+  the shared voxel helpers                                                       (config)
 - ``consistency``: the voxel tests ``tolerance_table``, ``lands_inside``, ``_lands_well_inside`` and
   the cached consistency rows                                                    (none of these)
 - ``masks``: the candidate masks from the histories, cores, components, tie-break  (consistency)
@@ -37,6 +37,7 @@ Layout, one concept a module; each imports only those above it in this list:
 Every name is importable from ``torchseg.segmentation`` as before the split.
 """
 
+from ..frame_order import frame_order
 from .config import AMBIGUOUS, OUTSIDE, REFINE_CHOICES, UNASSIGNED, SegmentationConfig
 from .consistency import _consistent_rows, _gather_moved, _lands_well_inside, lands_inside, tolerance_table
 from .finish import _all_frames, _place_points, finish, fold_frame, relabel
@@ -70,13 +71,10 @@ from .state import (
     Segmentation,
     SegmentationState,
     _add_segment,
-    _ball,
-    _dilate,
     _points,
     _present,
     _scatter,
     counts,
-    frame_order,
     start,
 )
 
@@ -85,8 +83,8 @@ __all__ = [
     "SegmentationConfig", "SegmentationState", "counts", "finish", "fold_frame", "frame_order", "lands_inside",
     "refine_history", "relabel", "start", "tolerance_table",
     # private names the tests and tools reach
-    "_add_segment", "_all_frames", "_allowed", "_ball", "_components", "_connected_to", "_consistent_rows",
-    "_core_distances", "_cores", "_dilate", "_discover_segments", "_estimate", "_face_neighbours",
+    "_add_segment", "_all_frames", "_allowed", "_components", "_connected_to", "_consistent_rows",
+    "_core_distances", "_cores", "_discover_segments", "_estimate", "_face_neighbours",
     "_follow_splits", "_gather_moved", "_lands_well_inside", "_laplacian", "_log_sum_per_voxel",
     "_neighbour_motions", "_new_segment_minimum", "_own_region", "_place_points", "_points", "_present",
     "_proximity", "_prune_pointless", "_refine_subvoxel", "_refined", "_refined_here", "_region",

@@ -17,7 +17,8 @@ def tolerance_table(hull: torch.Tensor, tolerance: int) -> torch.Tensor:
 
     With ``tolerance`` 1 this is "the trilinear sample of the hull is > 0": one of the 8
     voxel centres around q is occupied. ``tolerance`` 0 is exact nearest-voxel lookup
-    (then ``table[round(q)]``, no padding).
+    (then ``table[round(q)]``, no padding). Not ``grid.dilate``: the window is 2t voxels wide,
+    half a voxel off the voxel centres, the table of a floor lookup.
     """
     if tolerance <= 0:
         return hull

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import torch
 
+from ..labelling import label_counts
 from ..motion_search import region_near_points
 from .masks import _components, _update_masks
 from .motions import _estimate
@@ -80,7 +81,7 @@ def _discover_segments(state, config, motion_config) -> None:
     if not bool(unclaimed.any()):
         return
     labels, n = _components(state, unclaimed, config.connectivity)
-    sizes = torch.bincount(labels, minlength=n + 1)
+    sizes = label_counts(labels, n)
     sizes[0] = 0
     # a region that holds a point the clustering has not placed yet waits for that point's cluster
     sizes[labels[_unplaced_point_voxels(state, config)]] = 0

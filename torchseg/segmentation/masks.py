@@ -8,7 +8,7 @@ import warnings
 import torch
 
 from ..errors import TorchsegWarning
-from ..labelling import connected_components
+from ..labelling import components_with, connected_components, label_counts
 from ..motion_search import region_near_points
 from .consistency import _consistent_rows
 
@@ -99,12 +99,9 @@ def _connected_to(state, keep: torch.Tensor, seeds: torch.Tensor, config) -> tor
         return keep
     hit = labels[seeds & keep]
     if hit.numel() == 0:  # the seeds were all rejected: keep the largest component
-        sizes = torch.bincount(labels, minlength=n + 1)
+        sizes = label_counts(labels, n)
         sizes[0] = 0
         warnings.warn(f"segmentation: no seed voxel of a segment passed the consistency test; kept its largest "
                       f"component ({int(sizes.max())} voxels), which may hold another's", TorchsegWarning, stacklevel=2)
         return labels == sizes.argmax()
-    chosen = torch.zeros(n + 1, dtype=torch.bool, device=keep.device)
-    chosen[hit] = True
-    chosen[0] = False
-    return chosen[labels]
+    return components_with(labels, hit, n)

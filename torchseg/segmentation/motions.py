@@ -9,6 +9,8 @@ import warnings
 import torch
 
 from ..errors import TorchsegWarning
+from ..frame_order import towards_reference
+from ..grid import dilate
 from ..hull import Views
 from ..motion import RigidMotion
 from ..motion_search import (
@@ -21,7 +23,7 @@ from ..motion_search import (
 )
 from .config import SegmentationConfig
 from .masks import _update_masks
-from .state import Segment, SegmentationState, _dilate, _points, _present, _scatter
+from .state import Segment, SegmentationState, _points, _present, _scatter
 
 
 def refine_history(state: SegmentationState, config: SegmentationConfig,
@@ -61,7 +63,7 @@ def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:
     ref = state.reference_frame
     target = state.occupancy.get(frame, state.hulls[frame])
     ref_hull = state.occupancy.get(ref, state.ref_hull)
-    neighbour = frame - 1 if frame > ref else frame + 1
+    neighbour = towards_reference(frame, ref)
     init = seg.motions.get(neighbour, seg.motions[ref])
     region = _region(state, seg, config, motion_config)
     ref_pts, cur_pts = _points(state, seg, frame)
@@ -155,7 +157,7 @@ def _neighbour_motions(state, seg: Segment, frame: int) -> list[RigidMotion]:
         return []
     vol = torch.zeros(state.grid.shape, dtype=torch.bool, device=seg.origin.device)
     _scatter(vol, state.hull_index, seg.origin)
-    near = _dilate(vol, 1)[tuple(state.hull_index.unbind(1))]
+    near = dilate(vol, 1, ball=True)[tuple(state.hull_index.unbind(1))]
     out = []
     touching = (state.masks & near).sum(1)
     for row in touching.argsort(descending=True).tolist():

@@ -1,10 +1,9 @@
 """What the accumulation holds between folds: the segments (``Segment``), the state
-(``SegmentationState``, made by ``start``), the stage's result (``Segmentation``), the order frames
-are folded in, and the small voxel helpers every step shares."""
+(``SegmentationState``, made by ``start``), the stage's result (``Segmentation``), and the small
+helpers every step shares."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import torch
@@ -120,11 +119,6 @@ class Segmentation:
         return tuple(int((self.labels == i).sum()) for i in self.segment_ids)
 
 
-def frame_order(frames: int, reference_frame: int) -> list[int]:
-    """The order frames are folded in: onwards from the reference, then backwards from it."""
-    return [*range(reference_frame + 1, frames), *range(reference_frame - 1, -1, -1)]
-
-
 def start(ref_hull: torch.Tensor, grid: VoxelGrid, tracks: Tracks, reference_frame: int,
           clusters: tuple[tuple[int, ...], ...], ref_occupancy: torch.Tensor | None = None) -> SegmentationState:
     """The state before any frame is folded: one segment per point cluster, claiming the hull.
@@ -184,20 +178,3 @@ def _present(state, seg: Segment, frame: int) -> int:
 
 def _scatter(volume: torch.Tensor, index: torch.Tensor, values: torch.Tensor) -> None:
     volume[index[:, 0], index[:, 1], index[:, 2]] = values.to(volume.dtype)
-
-
-def _ball(r: float, device) -> torch.Tensor:
-    n = int(math.floor(r + 1e-9))
-    ax = torch.arange(-n, n + 1, device=device, dtype=torch.float32)
-    d2 = ax[:, None, None] ** 2 + ax[None, :, None] ** 2 + ax[None, None, :] ** 2
-    return (d2 <= r * r + 1e-6).float()
-
-
-def _dilate(mask: torch.Tensor, r: float) -> torch.Tensor:
-    """Voxels within Euclidean distance ``r`` (voxels) of ``mask`` (X, Y, Z) bool."""
-    if r < 1:
-        return mask
-    kernel = _ball(r, mask.device)
-    n = kernel.shape[0] // 2
-    out = torch.nn.functional.conv3d(mask.float()[None, None], kernel[None, None], padding=n)
-    return out[0, 0] > 0.5

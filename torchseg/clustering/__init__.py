@@ -90,7 +90,7 @@ from .steps import _challenged, _form, _step
 
 __all__ = [
     "ClusteringConfig", "PointClusters", "cluster_points", "update_clusters",
-    # private names the tests reach
+    # private names, importable as before the split (tests reach some)
     "_PairState", "_Series", "_apart", "_canonical", "_challenged", "_check_tracks", "_chi2_quantile_table",
     "_chi2_quantiles", "_compact", "_dissolve", "_evidence", "_fit", "_fit_scores", "_fits", "_fold", "_form",
     "_frame", "_gls_chi2", "_gls_score", "_link", "_linkage", "_majority", "_members", "_merge_rigid", "_partition",

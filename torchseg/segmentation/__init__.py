@@ -47,6 +47,7 @@ from .motions import (
     _estimate,
     _neighbour_motions,
     _own_region,
+    _own_region_to_score,
     _refine_subvoxel,
     _refined,
     _refined_here,
@@ -74,20 +75,21 @@ from .state import (
     _points,
     _present,
     _scatter,
+    _search_target,
     counts,
     start,
 )
 
 __all__ = [
-    "AMBIGUOUS", "OUTSIDE", "REFINE_CHOICES", "UNASSIGNED", "CoverageFit", "Segment", "Segmentation",
-    "SegmentationConfig", "SegmentationState", "counts", "finish", "fold_frame", "frame_order", "lands_inside",
+    "AMBIGUOUS", "CoverageFit", "OUTSIDE", "REFINE_CHOICES", "Segment", "Segmentation", "SegmentationConfig",
+    "SegmentationState", "UNASSIGNED", "counts", "finish", "fold_frame", "frame_order", "lands_inside",
     "refine_history", "relabel", "start", "tolerance_table",
-    # private names the tests and tools reach
+    # private names, importable as before the split (tests reach some)
     "_add_segment", "_all_frames", "_allowed", "_components", "_connected_to", "_consistent_rows",
-    "_core_distances", "_cores", "_discover_segments", "_estimate", "_face_neighbours",
-    "_follow_splits", "_gather_moved", "_lands_well_inside", "_laplacian", "_log_sum_per_voxel",
-    "_neighbour_motions", "_new_segment_minimum", "_own_region", "_place_points", "_points", "_present",
+    "_core_distances", "_cores", "_discover_segments", "_estimate", "_face_neighbours", "_follow_splits",
+    "_gather_moved", "_lands_well_inside", "_laplacian", "_log_sum_per_voxel", "_neighbour_motions",
+    "_new_segment_minimum", "_own_region", "_own_region_to_score", "_place_points", "_points", "_present",
     "_proximity", "_prune_pointless", "_refine_subvoxel", "_refined", "_refined_here", "_region",
-    "_resolution_frames", "_resolve", "_scatter", "_set_motion", "_splat_corners", "_tie_break",
+    "_resolution_frames", "_resolve", "_scatter", "_search_target", "_set_motion", "_splat_corners", "_tie_break",
     "_unplaced_point_voxels", "_update_masks",
 ]

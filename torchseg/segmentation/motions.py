@@ -23,7 +23,7 @@ from ..motion_search import (
 )
 from .config import SegmentationConfig
 from .masks import _update_masks
-from .state import Segment, SegmentationState, _points, _present, _scatter
+from .state import Segment, SegmentationState, _points, _present, _scatter, _search_target
 
 
 def refine_history(state: SegmentationState, config: SegmentationConfig,
@@ -43,8 +43,8 @@ def refine_history(state: SegmentationState, config: SegmentationConfig,
         return state
     changed = False
     for seg in state.segments:  # a loop over segments and frames (~10 x ~10); voxels stay batched
-        own = _own_region(state, seg)
-        if own is None or own.shape[0] < config.min_region_voxels:
+        own = _own_region_to_score(state, seg, config)
+        if own is None:
             continue
         for frame in state.folded[1:]:
             motion, score = _refined(state, seg, frame, seg.motions[frame], own, config, motion_config)
@@ -61,8 +61,6 @@ def refine_history(state: SegmentationState, config: SegmentationConfig,
 def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:
     """Motion of ``seg`` ref -> frame, started from its motion at the previously folded neighbour."""
     ref = state.reference_frame
-    target = state.occupancy.get(frame, state.hulls[frame])
-    ref_hull = state.occupancy.get(ref, state.ref_hull)
     neighbour = towards_reference(frame, ref)
     init = seg.motions.get(neighbour, seg.motions[ref])
     region = _region(state, seg, config, motion_config)
@@ -70,10 +68,11 @@ def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:
     inits = [init] + ([seg.guesses[frame]] if frame in seg.guesses else [])
     if not seg.points:
         inits += _neighbour_motions(state, seg, frame)
-    motion, score = estimate_motion(ref_pts, cur_pts, region, target, state.grid,
-                                    init=RigidMotion.stack(inits), config=motion_config, ref_hull=ref_hull)
-    own = _own_region(state, seg)
-    if own is not None and own.shape[0] >= config.min_region_voxels:
+    motion, score = estimate_motion(ref_pts, cur_pts, region, _search_target(state, frame), state.grid,
+                                    init=RigidMotion.stack(inits), config=motion_config,
+                                    ref_hull=_search_target(state, ref))
+    own = _own_region_to_score(state, seg, config)
+    if own is not None:
         refined, refined_score = _refined(state, seg, frame, motion, own, config, motion_config)
         if refined is not None:
             motion, score = refined, refined_score
@@ -93,11 +92,10 @@ def _refine_subvoxel(state, seg: Segment, own: torch.Tensor, views: Views, confi
     points = state.tracks.points[:, list(seg.points)]
     refined = refine_subvoxel(own, motions, views, state.grid, ref, motion_config, points[ref], points, frames)
     refined = refined.to(device=known.device, dtype=known.dtype)
-    target_of = {f: state.occupancy.get(f, state.hulls[f]) for f in frames}
-    ref_hull = state.occupancy.get(ref, state.ref_hull)
+    ref_hull = _search_target(state, ref)
     for f in frames:
         _set_motion(state, seg, f, refined[f],
-                    score_motion(own, target_of[f], state.grid, refined[f], motion_config, ref_hull))
+                    score_motion(own, _search_target(state, f), state.grid, refined[f], motion_config, ref_hull))
     return True
 
 
@@ -112,10 +110,8 @@ def _refined(state, seg: Segment, frame: int, motion: RigidMotion, own: torch.Te
     if not _refined_here(state, seg, frame, config):
         return None, None
     ref_pts, cur_pts = _points(state, seg, frame)
-    ref = state.reference_frame
-    return refine_motion(own, state.occupancy.get(frame, state.hulls[frame]), state.grid, motion,
-                         config=motion_config, ref_hull=state.occupancy.get(ref, state.ref_hull),
-                         ref_points=ref_pts, cur_points=cur_pts)
+    return refine_motion(own, _search_target(state, frame), state.grid, motion, config=motion_config,
+                         ref_hull=_search_target(state, state.reference_frame), ref_points=ref_pts, cur_points=cur_pts)
 
 
 def _set_motion(state, seg: Segment, frame: int, motion: RigidMotion, score) -> None:
@@ -127,8 +123,8 @@ def _set_motion(state, seg: Segment, frame: int, motion: RigidMotion, score) -> 
 
 def _region(state, seg: Segment, config, motion_config) -> torch.Tensor:
     """Reference voxels that score a segment's motions: its own voxels, else the hull near its points."""
-    own = _own_region(state, seg)
-    if own is not None and own.shape[0] >= config.min_region_voxels:
+    own = _own_region_to_score(state, seg, config)
+    if own is not None:
         return own
     if seg.points:
         pts = state.tracks.points[state.reference_frame, list(seg.points)]
@@ -149,6 +145,12 @@ def _own_region(state, seg: Segment) -> torch.Tensor | None:
     row = [s.id for s in state.segments].index(seg.id)
     own = state.masks[row] & (state.claims == 1)
     return state.hull_points[own]
+
+
+def _own_region_to_score(state, seg: Segment, config) -> torch.Tensor | None:
+    """``_own_region`` where it holds enough voxels (``min_region_voxels``) to score the motions, else None."""
+    own = _own_region(state, seg)
+    return own if own is not None and own.shape[0] >= config.min_region_voxels else None
 
 
 def _neighbour_motions(state, seg: Segment, frame: int) -> list[RigidMotion]:

@@ -176,5 +176,12 @@ def _present(state, seg: Segment, frame: int) -> int:
     return int((~(torch.isnan(ref_pts).any(-1) | torch.isnan(cur_pts).any(-1))).sum())
 
 
+def _search_target(state: SegmentationState, frame: int) -> torch.Tensor:
+    """(X, Y, Z) what the motion searches score ``frame`` against: its inside fractions where given, else its
+    bool hull (the reference frame's: ``ref_hull``)."""
+    hull = state.ref_hull if frame == state.reference_frame else state.hulls[frame]
+    return state.occupancy.get(frame, hull)
+
+
 def _scatter(volume: torch.Tensor, index: torch.Tensor, values: torch.Tensor) -> None:
     volume[index[:, 0], index[:, 1], index[:, 2]] = values.to(volume.dtype)

@@ -70,12 +70,15 @@ by one exactly as repeated ``update_clusters`` calls would.
 Layout, one concept a module; each imports only those above it in this list:
 
 - ``config``: ``ClusteringConfig``
-- ``result``: ``PointClusters``                                                  (none of these)
-- ``evidence``: the pair evidence (``_Series``, ``_PairState``, ``_fold``, ``_ratio``, ``_evidence``)  (config)
-- ``joint_test``: the fit of a point to a cluster (``_fits``, ``_fit``, ``_gls_chi2``)  (evidence)
-- ``partition``: the best partition (``_linkage``, ``_partition``) and the label bookkeeping  (joint_test)
-- ``steps``: one folded frame's split, join and form (``_step``)                  (partition)
-- ``folding``: ``cluster_points``, ``update_clusters``: what the pipeline calls    (all of the above)
+- ``result``: ``PointClusters``                                     (imports none of these)
+- ``evidence``: the pair evidence (``_Series``, ``_PairState``, ``_fold``, ``_ratio``,
+  ``_evidence``)                                                     (config)
+- ``joint_test``: the fit of a point to a cluster (``_fits``, ``_fit``, ``_gls_chi2``)
+                                                                     (config, evidence)
+- ``partition``: the best partition (``_linkage``, ``_partition``) and the label
+  bookkeeping (``_compact``, ``_canonical``)                         (config, evidence, joint_test)
+- ``steps``: one folded frame's split, join and form (``_step``)     (config, evidence, joint_test, partition)
+- ``folding``: ``cluster_points``, ``update_clusters``: what the pipeline calls  (all of the above)
 
 Every name is importable from ``torchseg.clustering`` as before the split.
 """

@@ -27,14 +27,15 @@ Layout, one concept a module; each imports only those above it in this list:
 - ``state``: ``Segment``, ``SegmentationState`` (``start``, ``counts``), the result ``Segmentation``,
   the shared voxel helpers                                                       (config)
 - ``consistency``: the voxel tests ``tolerance_table``, ``lands_inside``, ``_lands_well_inside`` and
-  the cached consistency rows                                                    (none of these)
+  the cached consistency rows                                                    (imports none of these)
 - ``masks``: the candidate masks from the histories, cores, components, tie-break  (consistency)
 - ``motions``: each segment's motion per frame, ``refine_history``                 (config, state, masks)
 - ``growth``: splits, segments found in unclaimed volume, their pruning            (state, masks, motions)
 - ``resolution``: ``_resolve`` and its terms (``CoverageFit``, ``_splat_corners``)  (consistency, masks)
 - ``finish``: ``fold_frame``, ``finish``, ``relabel``: what the pipeline calls     (all of the above)
 
-Every name is importable from ``torchseg.segmentation`` as before the split.
+Every name is importable from ``torchseg.segmentation`` as before the split, but ``_dilate`` and
+``_ball``, now ``grid.dilate``.
 """
 
 from ..frame_order import frame_order

@@ -61,8 +61,13 @@ def test_coverage_gradient_is_the_gradient_of_the_energy(seed):
     assert torch.allclose(fit.gradient(q), q_ref.grad, atol=1e-10)
     # corners recomputed chunk by chunk (a tiny memory budget) give the same gradient
     small = CoverageFit(points, motions, hulls, grid, segment, voxel, chunk_bytes=2048)
-    assert small._kept is None and len(small.chunks) > 1
+    assert all(local is None for *_, local in small._frame) and len(small.chunks) > 1
     assert torch.allclose(small.gradient(q), q_ref.grad, atol=1e-10)
+    # a budget for one frame's corners: the first kept, the second recomputed, the same gradient
+    one = segment.shape[0] * 8 * (8 + points.element_size())
+    mixed = CoverageFit(points, motions, hulls, grid, segment, voxel, chunk_bytes=one)
+    assert [local is None for *_, local in mixed._frame] == [False, True]
+    assert torch.allclose(mixed.gradient(q), q_ref.grad, atol=1e-10)
 
 
 @pytest.mark.parametrize("chunk_bytes", [256 * 2**20, 2048])
@@ -335,3 +340,24 @@ def test_no_surviving_seed_keeps_the_largest_component_and_says_so():
         got = segmentation._connected_to(state, keep, seeds, SegmentationConfig())
     sizes = [int(((x <= 3) & keep).sum()), int(((x >= 8) & keep).sum())]
     assert torch.equal(got, (x >= 8) if sizes[1] > sizes[0] else (x <= 3))
+
+
+def test_resolution_frames_are_capped_evenly_in_time_in_fold_order():
+    """A long capture's resolution fits at most max_frames folded frames: the first and last in time,
+    the rest spread evenly between them, in the order they were folded; frames with a rejected motion
+    are left out first; no cap (0) or a short capture keeps them all."""
+    from types import SimpleNamespace
+
+    from torchseg.segmentation import _resolution_frames, frame_order
+
+    order = frame_order(40, 10)  # 10, 11, ..., 39, 9, ..., 0
+    seg = SimpleNamespace(skipped={12})
+    state = SimpleNamespace(folded=order, segments=[seg])
+    every = [f for f in order[1:] if f != 12]
+    assert _resolution_frames(state, 0) == every and _resolution_frames(state, 100) == every
+    capped = _resolution_frames(state, 6)
+    assert len(capped) == 6 and min(capped) == 0 and max(capped) == 39 and 12 not in capped
+    assert capped == [f for f in every if f in capped]  # fold order kept
+    in_time = sorted(every)
+    gaps = torch.diff(torch.tensor([in_time.index(f) for f in sorted(capped)]))
+    assert int(gaps.max() - gaps.min()) <= 1  # evenly spread over the usable frames (to the rounding of one)

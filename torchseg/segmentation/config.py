@@ -37,6 +37,9 @@ class SegmentationConfig:
     """at most this many segments are created from unclaimed volume over a run"""
     resolution_iterations: int = 100
     """exponentiated-gradient steps of the final resolution (segments rebuilding every frame's hull)"""
+    resolution_max_frames: int = 24
+    """the resolution fits at most this many folded frames, spread evenly over the capture (its cost is linear in
+    them); 0: every frame"""
     resolution_step: float = 3.0
     """step size of those iterations (in log-assignment per unit of coverage residual)"""
     resolution_smoothness: float = 0.1
@@ -65,7 +68,7 @@ class SegmentationConfig:
         check_flag("segmentation.resolution_fractions", self.resolution_fractions)
         check_choice("segmentation.connectivity", self.connectivity, (6, 18, 26))
         for name in ("tolerance_voxels", "min_region_voxels", "max_new_segments", "resolution_iterations",
-                     "chunk_bytes"):
+                     "resolution_max_frames", "chunk_bytes"):
             check_number(f"segmentation.{name}", getattr(self, name), integer=True, minimum=0)
         for name in ("seed_radius_voxels", "min_core_consistency", "new_segment_volume", "new_segment_fraction",
                      "resolution_step", "resolution_smoothness", "resolution_proximity",

@@ -41,7 +41,7 @@ def _resolve(state, config) -> tuple[torch.Tensor, torch.Tensor]:
     if S <= 1:
         return torch.zeros(V, dtype=torch.long, device=dev), torch.full((V,), float(S), device=dev)
     allowed = _allowed(state, config)
-    frames = _resolution_frames(state)
+    frames = _resolution_frames(state, config.resolution_max_frames)
     pairs = allowed.nonzero()  # (P, 2): segment, voxel
     seg_of, vox_of = pairs[:, 0], pairs[:, 1]
     log_q = -torch.log(allowed.sum(0).to(state.hull_points.dtype))[vox_of]
@@ -114,11 +114,22 @@ def _allowed(state, config) -> torch.Tensor:
     return allowed
 
 
-def _resolution_frames(state) -> list[int]:
-    """The folded frames the resolution fits: those where no segment's motion was rejected (all if none)."""
+def _resolution_frames(state, max_frames: int = 0) -> list[int]:
+    """The folded frames the resolution fits: those where no segment's motion was rejected (all if none),
+    in fold order; past ``max_frames`` (> 0), that many spread evenly over them in time, the first and last kept.
+
+    The coverage term's cost is linear in these frames (every pair splatted in each, every step), and what
+    it decides saturates long before a long capture's hundreds of frames: a capped, evenly spread set keeps
+    the resolution's cost the same at 300 frames as at 24."""
     frames = state.folded[1:]
     good = [f for f in frames if not any(f in seg.skipped for seg in state.segments)]
-    return good or frames
+    frames = good or frames
+    if 0 < max_frames < len(frames):
+        in_time = sorted(frames)
+        pick = torch.linspace(0, len(frames) - 1, max_frames, dtype=torch.float64).round().long().unique()
+        chosen = {in_time[i] for i in pick.tolist()}
+        frames = [f for f in frames if f in chosen]
+    return frames
 
 
 class CoverageFit:
@@ -128,8 +139,10 @@ class CoverageFit:
     Z) bool on ``grid``; the P assignment pairs give voxel[p] to segment[p]. D_k is the
     trilinear splat (the adjoint of trilinear sampling, voxel centres on the integer
     indices) of every pair's moved point weighted by q (P,); mass splatted beyond the grid
-    counts as over-covering, with a residual of 1. The splat corners are computed once and
-    kept when they fit ``chunk_bytes``, else recomputed chunk by chunk at each call.
+    counts as over-covering, with a residual of 1. Each frame is fitted over only the cells its
+    pairs reach; the splat corners are computed once and kept for as many frames as fit
+    ``chunk_bytes``, and recomputed at each call for the rest (a frame at a time, so the memory
+    stays that of the kept frames and one more).
 
     fixed (P,) bool, optional: pairs whose weight stays 1 (a voxel only one segment may
     take). Their splat is taken off the targets once, so each call splats and gathers only
@@ -147,7 +160,7 @@ class CoverageFit:
         self.cells = hulls[0].numel()
         T = hulls.shape[0]
         # the hull of each frame, with one cell more for everything beyond the grid
-        self.targets = torch.cat([hulls.reshape(T, -1), hulls.new_zeros(T, 1)], 1).to(points.dtype)
+        targets = torch.cat([hulls.reshape(T, -1), hulls.new_zeros(T, 1)], 1).to(points.dtype)
         self.frames = T
         step = max(1, chunk_bytes // self.PAIR_BYTES)
         if fixed is not None:  # the fixed pairs' coverage, taken off the targets once
@@ -155,12 +168,14 @@ class CoverageFit:
             for t in range(T):
                 for c in torch.arange(self.segment.shape[0], device=segment.device).split(step):
                     lin, w = self._corners(t, c)
-                    self.targets[t].index_add_(0, lin.reshape(-1), -w.reshape(-1))
+                    targets[t].index_add_(0, lin.reshape(-1), -w.reshape(-1))
             segment, voxel = segment[self.free], voxel[self.free]
         self.segment, self.voxel = segment, voxel
         self.chunks = torch.arange(segment.shape[0], device=segment.device).split(step)
-        kept = segment.shape[0] * T * 8 * 2 * (8 + points.element_size()) <= chunk_bytes
-        self._kept = [self._compact(t) for t in range(T)] if kept else None
+        # each frame over only the cells its pairs reach; the corners kept for as many frames as fit the budget
+        per_frame = max(1, segment.shape[0] * 8 * (8 + points.element_size()))
+        kept = min(T, chunk_bytes // per_frame)
+        self._frame = [self._compact(t, targets[t], keep=t < kept) for t in range(T)]
 
     def _corners(self, t: int, chunk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         R = self.motions.R[:, t].to(self.points.dtype)
@@ -168,18 +183,16 @@ class CoverageFit:
         lin, w = _splat_corners(self.points, R, off, self.grid, self.segment[chunk], self.voxel[chunk], self.cells)
         return lin, (w if self.mass is None else w * self.mass[self.voxel[chunk]][:, None])
 
-    def _compact(self, t: int):
-        """Frame t over only the cells the pairs reach: (target (U,), beyond (U,) bool, [(index, w)] per chunk)."""
+    def _compact(self, t: int, target: torch.Tensor, keep: bool):
+        """Frame t over only the cells the pairs reach: (target (U,), beyond (U,) bool, cells (U,) sorted flat
+        indices, and [(local index (p, 8), w (p, 8))] per chunk where kept, else None)."""
         corners = [self._corners(t, c) for c in self.chunks]
         cells, inverse = torch.unique(torch.cat([lin.reshape(-1) for lin, _ in corners]), return_inverse=True)
-        sizes = [lin.numel() for lin, _ in corners]
-        local = [(i.reshape(-1, 8), w) for i, (_, w) in zip(inverse.split(sizes), corners)]
-        return self.targets[t, cells], cells == self.cells, local
-
-    def _whole(self, t: int):
-        """Frame t over the whole grid, its corners recomputed chunk by chunk as they are read."""
-        beyond = torch.arange(self.cells + 1, device=self.targets.device) == self.cells
-        return self.targets[t], beyond, (self._corners(t, c) for c in self.chunks)
+        local = None
+        if keep:
+            sizes = [lin.numel() for lin, _ in corners]
+            local = [(i.reshape(-1, 8), w) for i, (_, w) in zip(inverse.split(sizes), corners)]
+        return target[cells], cells == self.cells, cells, local
 
     def gradient(self, q: torch.Tensor) -> torch.Tensor:
         """(P,) the gradient of the coverage term at the assignment weights q (P,)."""
@@ -192,14 +205,14 @@ class CoverageFit:
     def _gradient(self, q: torch.Tensor) -> torch.Tensor:
         grad = torch.zeros_like(q)
         for t in range(self.frames):  # a loop over frames; pairs are batched in chunks
-            target, beyond, corners = self._kept[t] if self._kept is not None else self._whole(t)
+            target, beyond, cells, local = self._frame[t]
+            if local is None:  # recomputed, mapped to the frame's cells: the same indices as kept ones
+                local = [(torch.searchsorted(cells, lin), w) for lin, w in (self._corners(t, c) for c in self.chunks)]
             cover = torch.zeros_like(target)
-            for (lin, w), c in zip(corners, self.chunks):
+            for (lin, w), c in zip(local, self.chunks):
                 cover.index_add_(0, lin.reshape(-1), (w * q[c, None]).reshape(-1))
             residual = torch.where(beyond, 1.0, cover - target)
-            if self._kept is None:  # the generator is spent: recompute the corners for the gather
-                corners = (self._corners(t, c) for c in self.chunks)
-            for (lin, w), c in zip(corners, self.chunks):
+            for (lin, w), c in zip(local, self.chunks):
                 grad[c] += (residual[lin] * w).sum(1)
         return grad / self.frames
 

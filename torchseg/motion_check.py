@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .errors import ConfigError, ShapeError, TorchsegWarning, check_number, check_shape, plain
+from .errors import ShapeError, TorchsegWarning, check_flag, check_number, check_shape
 from .grid import VoxelGrid
 from .motion import RigidMotion, axis_angle_to_matrix, matrix_to_axis_angle, rotation_angle
 from .segmentation import Segmentation
@@ -73,8 +73,7 @@ class MotionCheckConfig:
 
     def __post_init__(self):
         for name in ("enabled", "replace"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"motion_check.{name}: expected true or false, got {plain(getattr(self, name))}")
+            check_flag(f"motion_check.{name}", getattr(self, name))
         check_number("motion_check.threshold", self.threshold, minimum=0, maximum=1)
         check_number("motion_check.spread", self.spread, above=0)
         check_number("motion_check.max_voxels", self.max_voxels, integer=True, minimum=1)
@@ -111,8 +110,9 @@ def check_motions(seg: Segmentation, hulls, grid: VoxelGrid, tracks: Tracks, ref
     """
     config = config or MotionCheckConfig()
     S, F = seg.motions.batch_shape
-    if len(hulls) != F or tuple(hulls[reference_frame if 0 <= reference_frame < F else 0].shape) != grid.shape:
-        raise ShapeError(f"hulls: expected {F} frames of shape {grid.shape}, got {len(hulls)} frames")
+    if len(hulls) != F or (F and tuple(hulls[0].shape) != grid.shape):
+        got = f"{len(hulls)} frames" + (f" of shape {tuple(hulls[0].shape)}" if len(hulls) else "")
+        raise ShapeError(f"hulls: expected {F} frames of shape {grid.shape}, got {got}")
     check_shape("tracks.points", tracks.points, (F, None, 3))
     if not 0 <= reference_frame < max(F, 1):
         raise ShapeError(f"reference_frame: expected 0 <= reference_frame < {F}, got {reference_frame}")

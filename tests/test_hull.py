@@ -677,3 +677,54 @@ def test_empty_hull_and_over_budget_grid_are_refused(arm_small):
     per_voxel = 1 / 8 + 1  # a bit-packed hull and a one-byte fraction a frame
     assert numel * scene.frames * per_voxel <= config.max_grid_bytes  # the size it names fits
     assert numel * scene.frames * per_voxel > 0.5 * config.max_grid_bytes  # and is not far too coarse
+
+
+def test_screen_views_leaves_out_a_view_alone_in_rejecting_and_keeps_noisy_masks(arm_small):
+    """A mask cut near its edge rejects less than ``disagreement`` of the hull, but many times what any other
+    view rejects: left out by ``disagreement_ratio`` (and kept with the ratio test off). Every mask's
+    boundary 1 px off moves every view alike: nothing is left out."""
+    import dataclasses
+
+    import torch.nn.functional as F
+
+    from torchseg.errors import TorchsegWarning
+    from torchseg.hull import _rejected_share, carve, screen_views
+
+    scene, grid, config = arm_small
+    sil = scene.silhouettes.clone()
+    cols = sil[4, 1].any(0).nonzero()[:, 0]
+    sil[4, 1, :, int(torch.quantile(cols.float(), 0.8)):] = False  # the last fifth of the object's columns
+    cut = dataclasses.replace(scene, silhouettes=sil)
+    loose = dataclasses.replace(config, max_disagreeing_views=config.max_disagreeing_views + 1)
+    absent = torch.zeros(1, len(scene.cameras), dtype=torch.bool)
+    share = _rejected_share(cut, grid, carve(scene.cameras, sil[4:5], grid, loose, absent), absent, loose, 4)[0]
+    assert config.disagreement_floor <= float(share[1]) < config.disagreement  # the absolute test keeps it
+    assert float(share[1]) >= config.disagreement_ratio * float(share[torch.arange(len(share)) != 1].max())
+    with pytest.warns(TorchsegWarning, match=r"'cam01' left out of frame 4"):
+        assert screen_views(cut, grid, config).absent.nonzero().tolist() == [[4, 1]]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert screen_views(cut, grid, dataclasses.replace(config, disagreement_ratio=0)).absent is None
+        x = scene.silhouettes.float().flatten(0, 1)[:, None]
+        g = torch.Generator().manual_seed(0)
+        grown, shrunk = F.max_pool2d(x, 3, 1, 1), -F.max_pool2d(-x, 3, 1, 1)
+        noisy = torch.where(torch.rand(x.shape[0], 1, 1, 1, generator=g) < 0.5, grown, shrunk)
+        noisy = dataclasses.replace(scene, silhouettes=(noisy[:, 0] > 0.5).view_as(scene.silhouettes))
+        assert screen_views(noisy, grid, config).absent is None
+
+
+def test_dilate_is_the_cube_or_the_ball_around_each_voxel():
+    """``grid.dilate`` (three separable passes from radius 2) against the definition: a voxel is set when a
+    voxel of the mask lies within L-inf (or, with ``ball``, Euclidean) distance ``radius``; beyond is empty."""
+    from torchseg.grid import dilate
+
+    g = torch.Generator().manual_seed(2)
+    mask = torch.rand(2, 9, 8, 7, generator=g) > 0.97
+    grid = torch.stack(torch.meshgrid(*(torch.arange(n) for n in mask.shape[1:]), indexing="ij"), -1).view(-1, 3)
+    for radius, ball in ((1, False), (2, False), (3, False), (2.5, True)):
+        grown = dilate(mask, radius, ball=ball)
+        for b in range(mask.shape[0]):
+            on = mask[b].nonzero().float()
+            d = torch.cdist(grid.float(), on, p=2 if ball else float("inf"))
+            expect = (d <= radius + 1e-6).any(1).view(mask.shape[1:])
+            assert torch.equal(grown[b], expect), (radius, ball)

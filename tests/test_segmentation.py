@@ -1,6 +1,8 @@
 """The segmentation past the paper's labels: the tie-break of contested voxels, the resolution
 (segments that rebuild every frame's hull, ``segmentation._resolve``) and the placement of points."""
 
+import warnings
+
 import pytest
 import torch
 
@@ -361,3 +363,146 @@ def test_resolution_frames_are_capped_evenly_in_time_in_fold_order():
     in_time = sorted(every)
     gaps = torch.diff(torch.tensor([in_time.index(f) for f in sorted(capped)]))
     assert int(gaps.max() - gaps.min()) <= 1  # evenly spread over the usable frames (to the rounding of one)
+
+
+def _bars_folded_through_tolerance(hulls, config, wrong_b=0.0, wrong_both=0.0):
+    """The sliding bars with their true motions (bar B's off by ``wrong_b`` metres along y, both bars' by
+    ``wrong_both``), masks at the truth, every frame folded through ``choose_tolerance`` with the given hulls."""
+    state, ref_hull, _, truth = _bars_state()
+    idx = state.hull_index
+    lab = truth[idx[:, 0], idx[:, 1], idx[:, 2]]
+    state.masks = torch.stack([lab == 1, lab == 2])
+    for f in range(1, hulls.shape[0]):
+        for seg, off in zip(state.segments, (wrong_both, wrong_b + wrong_both)):
+            m = seg.motions[f]
+            seg.motions[f] = RigidMotion(m.R, m.t + torch.tensor([0.0, off, 0.0], dtype=m.t.dtype))
+        segmentation.choose_tolerance(state, f, hulls[f], config)
+    return state
+
+
+def test_tolerance_grows_with_the_hull_noise_only():
+    """Clean hulls keep the least tolerance; hulls eroded by a voxel all round (every mask a pixel in) cut
+    the bars' surfaces under their true motions, and the capture's tolerance grows to 2, every folded
+    frame's table with it. Off (noise_share 0) or capped (max_tolerance_voxels 1) it stays 1."""
+    from torchseg.grid import dilate
+
+    _, _, hulls, _, _, _, _ = _sliding_bars()
+    config = SegmentationConfig()
+    clean = _bars_folded_through_tolerance(hulls, config)
+    assert clean.tolerance == 1
+    assert all(torch.equal(clean.targets[f], segmentation.tolerance_table(hulls[f], 1)) for f in clean.folded[1:])
+    eroded = ~dilate(~hulls, 1)
+    noisy = _bars_folded_through_tolerance(eroded, config)
+    assert noisy.tolerance == 2
+    for f in noisy.folded[1:]:
+        assert torch.equal(noisy.targets[f], segmentation.tolerance_table(eroded[f], 2))
+        assert noisy.noise[f][0] > 0.25 and noisy.noise[f][1] == 0  # the share outside at tolerance 1, 2
+    assert _bars_folded_through_tolerance(eroded, SegmentationConfig(noise_share=0)).tolerance == 1
+    from torchseg.errors import TorchsegWarning
+
+    with pytest.warns(TorchsegWarning, match=r"tolerance of 2 voxels"):
+        segmentation.finish(noisy, hulls.shape[0], config)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        segmentation.warn_if_raised(clean, config)
+    assert _bars_folded_through_tolerance(eroded, SegmentationConfig(max_tolerance_voxels=1)).tolerance == 1
+
+
+def test_one_wrong_fit_does_not_loosen_the_tolerance():
+    """Bar B's point fit 2.5 voxels off in every frame puts most of its voxels outside the clean hull, but
+    that is its own error, not the hull's noise: the median over the segments keeps the tolerance at 1."""
+    _, _, hulls, _, _, _, _ = _sliding_bars()
+    config = SegmentationConfig()
+    state = _bars_folded_through_tolerance(hulls, config, wrong_b=0.05)
+    assert state.tolerance == 1
+    assert all(float(state.noise[f].max()) == 0 for f in state.folded[1:])  # the lower median: bar A's
+
+
+def test_fits_a_voxel_off_are_not_taken_for_hull_noise():
+    """Every fit 1.2 voxels off along y (clicks a pixel off on small segments) puts a face of each bar outside
+    the clean hull at tolerance 1, but half a voxel's nudge undoes it: the tolerance stays 1. On hulls eroded
+    all round no nudge helps, and it grows."""
+    from torchseg.grid import dilate
+
+    _, _, hulls, _, _, _, _ = _sliding_bars()
+    config = SegmentationConfig()
+    state = _bars_folded_through_tolerance(hulls, config, wrong_both=0.024)
+    off = segmentation.lands_inside(state.hull_points, state.segments[0].motions[1][None],
+                                    segmentation.tolerance_table(hulls[1], 1), state.grid, 1)[0]
+    assert not bool(off[state.masks[0]].all())  # without the nudge bar A's face would be outside
+    assert state.tolerance == 1
+    assert _bars_folded_through_tolerance(~dilate(~hulls, 1), config, wrong_both=0.024).tolerance == 2
+
+
+def test_a_changed_tolerance_recomputes_the_rows_of_frames_folded_before():
+    """Frame 1 clean, frames 2 and 3 eroded: the tolerance grows at frame 3 (the median frame is noisy
+    then), frame 1's table with it, and its cached consistency rows give way to rows at the new tolerance."""
+    from torchseg.grid import dilate
+
+    _, _, hulls, _, _, _, _ = _sliding_bars()
+    mixed = torch.cat([hulls[:2], ~dilate(~hulls[2:], 1)])
+    config = SegmentationConfig()
+    state, _, _, truth = _bars_state()
+    idx = state.hull_index
+    lab = truth[idx[:, 0], idx[:, 1], idx[:, 2]]
+    state.masks = torch.stack([lab == 1, lab == 2])
+    state.folded = [0]
+    tolerances, first_rows = [], None
+    for f in range(1, mixed.shape[0]):
+        state.folded.append(f)
+        segmentation.choose_tolerance(state, f, mixed[f], config)
+        tolerances.append(state.tolerance)
+        if f == 1:
+            first_rows = segmentation._consistent_rows(state, config)[:, 0].clone()
+    assert tolerances == [1, 1, 2]
+    assert torch.equal(state.targets[1], segmentation.tolerance_table(mixed[1], 2))
+    rows = segmentation._consistent_rows(state, config)  # (S, T, V)
+    expect = segmentation.lands_inside(state.hull_points, RigidMotion.stack([s.motions[1] for s in state.segments]),
+                                       segmentation.tolerance_table(mixed[1], 2), state.grid, 2)
+    assert torch.equal(rows[:, 0], expect) and not torch.equal(rows[:, 0], first_rows)  # not the cached rows
+    assert first_rows[0, lab == 1].all() and first_rows[1, lab == 2].all()  # each bar inside under its motion
+
+
+def test_own_voxels_away_from_others_match_a_dilation_per_segment():
+    """The one-pass owner filter of the tolerance's witnesses against the obvious reference: each segment's
+    sole voxels minus the dilation (``AWAY_VOXELS``) of every voxel another segment claims."""
+    from types import SimpleNamespace
+
+    from torchseg.grid import dilate
+    from torchseg.segmentation import tolerance
+
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        hull = torch.rand(20, 18, 22, generator=g) > 0.3
+        idx = hull.nonzero()
+        centres = torch.rand(5, 3, generator=g) * torch.tensor([20.0, 18.0, 22.0])
+        d = torch.cdist(idx.float(), centres)
+        masks = (d <= d.min(1, keepdim=True).values + 2.0).T.contiguous()
+        masks &= torch.rand(5, idx.shape[0], generator=g) > 0.05
+        state = SimpleNamespace(masks=masks, segments=list(range(5)), hull_index=idx)
+        rows = [0, 2, 3]
+        claims = masks.sum(0)
+        lo = idx.min(0).values
+        local = (idx - lo).unbind(1)
+        expect = []
+        for s in rows:
+            others = torch.zeros(*(idx.max(0).values - lo + 1).tolist(), dtype=torch.bool)
+            others[local] = claims - masks[s].long() > 0
+            expect.append(masks[s] & (claims == 1) & ~dilate(others, tolerance.AWAY_VOXELS)[local])
+        got = tolerance._own_interior(state, rows)
+        assert torch.equal(got, torch.stack(expect)) and bool(got.any())
+
+
+def test_tolerance_table_matches_the_window_it_stands_for():
+    """The separable table against the obvious reference: ``table[j]`` holds when a hull voxel lies in the
+    window ``j - t .. j + t - 1`` along every axis (an occupied centre within L-inf < t of a point in cell j - 1)."""
+    g = torch.Generator().manual_seed(1)
+    hull = torch.rand(9, 7, 8, generator=g) > 0.93
+    for t in (1, 2, 3):
+        table = segmentation.tolerance_table(hull, t)
+        assert table.shape == tuple(n + 1 for n in hull.shape)
+        occupied = hull.nonzero()
+        for j in [(0, 0, 0), (3, 2, 4), (9, 7, 8), (5, 1, 0), *(torch.randint(0, 8, (20, 3), generator=g).tolist())]:
+            lo, hi = torch.tensor(j) - t, torch.tensor(j) + t - 1
+            expect = bool(((occupied >= lo) & (occupied <= hi)).all(1).any())
+            assert bool(table[tuple(j)]) == expect, (t, j)

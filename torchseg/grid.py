@@ -52,8 +52,20 @@ def dilate(mask: torch.Tensor, radius: float, ball: bool = False) -> torch.Tenso
         kernel = (d2 <= radius * radius + 1e-6).to(torch.float32)
         grown = torch.nn.functional.conv3d(volume, kernel[None, None], padding=r) > 0.5
     else:
-        grown = torch.nn.functional.max_pool3d(volume, 2 * r + 1, 1, r) > 0
+        grown = max_filter(volume, r) > 0
     return grown.reshape(mask.shape)
+
+
+def max_filter(volume: torch.Tensor, radius: int) -> torch.Tensor:
+    """(N, 1, X, Y, Z) float: the largest value of ``volume`` (N, 1, X, Y, Z) float within L-infinity distance
+    ``radius`` (an int >= 1) of each voxel; beyond the volume counts as -inf."""
+    r = int(radius)
+    if r < 2:  # one pass of the 3^3 cube reads fewer voxels than three passes
+        return torch.nn.functional.max_pool3d(volume, 2 * r + 1, 1, r)
+    k = 2 * r + 1  # the cube is separable: three 1-D passes of (2r + 1) instead of (2r + 1)^3 reads
+    for kernel, pad in (((k, 1, 1), (r, 0, 0)), ((1, k, 1), (0, r, 0)), ((1, 1, k), (0, 0, r))):
+        volume = torch.nn.functional.max_pool3d(volume, kernel, 1, pad)
+    return volume
 
 
 @dataclass(frozen=True)

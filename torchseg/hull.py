@@ -97,6 +97,11 @@ class HullConfig:
     disagreement: float = 0.4
     """A view whose mask rejects this share of the hull the other views agree on is left out of that frame, with a
     warning (a mask the segmenter lost the object in); 1 turns the check off."""
+    disagreement_ratio: float = 8.0
+    """... and so is one that rejects at least this many times the share of the frame's next most rejecting view and
+    of its own median frame, and at least ``disagreement_floor`` (a cut mask that misses part of the object); 0: off"""
+    disagreement_floor: float = 0.1
+    """the least share a view must reject to be left out by ``disagreement_ratio``"""
     max_absent_views: int = 1
     """Most views a frame may carve without (missing or left out); more raise an error naming cameras and frames."""
 
@@ -110,6 +115,8 @@ class HullConfig:
         check_number("hull.coarse_margin_px", self.coarse_margin_px, minimum=0)
         check_choice("hull.missing_silhouettes", self.missing_silhouettes, MISSING_SILHOUETTES)
         check_number("hull.disagreement", self.disagreement, above=0, maximum=1)
+        check_number("hull.disagreement_ratio", self.disagreement_ratio, minimum=0)
+        check_number("hull.disagreement_floor", self.disagreement_floor, minimum=0, maximum=1)
         check_number("hull.max_absent_views", self.max_absent_views, integer=True, minimum=0)
 
 
@@ -331,8 +338,11 @@ def screen_views(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(
 
     A view disagrees when its mask rejects at least ``config.disagreement`` of the voxels the other
     views agree on (the hull carved with one more disagreeing view allowed, ``k + 1`` of C) that it
-    sees: a mask the segmenter lost the object in, or cut, while the other views see the whole object.
-    A boundary a pixel or two off rejects only a thin shell. At most ``config.max_absent_views``
+    sees, or ``config.disagreement_ratio`` times the share of the frame's next most rejecting view
+    and of the view's own median frame (and at least ``config.disagreement_floor``): a mask the
+    segmenter lost the object in, or cut, while the other views see the whole object. A boundary a
+    pixel or two off rejects only a thin shell, and every view's alike; a view that alone carves
+    much of the object rejects much of that hull, but in every frame. At most ``config.max_absent_views``
     views are left out of a frame, counting those absent already (missing silhouette files),
     the worst first; more missing files than that in one frame raise ``SceneError`` naming
     the cameras and frames, and so does any missing file under ``missing_silhouettes =
@@ -366,11 +376,20 @@ def screen_views(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(
                                                               loose, absent[s:s + step]), absent[s:s + step], loose, s)
                            for s in range(0, F, step)])  # (F, C), 0 where absent
         rank = share.argsort(1, descending=True).argsort(1)  # (F, C) 0 for the worst view
-        dropped = (share >= config.disagreement) & (rank < room[:, None])
+        second = share.topk(2, dim=1).values[:, 1:]  # (F, 1) the next most rejecting view's share
+        usual = torch.where(absent, torch.nan, share).nanmedian(0).values.nan_to_num(0)  # (C,) each view's
+        # noise moves every view's boundary, so that the worst view rejects a few times the next one at most
+        # (masks 2 px off: up to 4.4x); a view that alone carves much of the object (a camera above it) rejects
+        # many times the others' share but does so in every frame; a lost or cut mask is alone in rejecting,
+        # in its frame (15-34x the next view, 20x its own other frames)
+        ratio = config.disagreement_ratio
+        outlier = ((ratio > 0) & (share >= config.disagreement_floor) & (share >= ratio * second)
+                   & (share >= ratio * usual))
+        dropped = ((share >= config.disagreement) | outlier) & (rank < room[:, None])
         for f, c in dropped.nonzero().tolist():
             warnings.warn(f"hull: camera {scene.cameras.names[c]!r} left out of frame {f}: its silhouette rejects "
-                          f"{100 * float(share[f, c]):.0f}% of the hull the other views agree on", TorchsegWarning,
-                          stacklevel=2)
+                          f"{100 * float(share[f, c]):.0f}% of the hull the other views agree on (the next view "
+                          f"{100 * float(second[f, 0]):.0f}%)", TorchsegWarning, stacklevel=2)
         absent |= dropped
     return replace(scene, absent=absent if bool(absent.any()) else None)
 

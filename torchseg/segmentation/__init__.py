@@ -2,7 +2,8 @@
 
 For every segment and folded frame k, each reference hull voxel moved by the segment's
 motion ``frame_k_from_ref`` must land inside the frame-k hull dilated by
-``tolerance_voxels`` (the discretisation margin). A segment's candidate mask is the set
+the capture's tolerance: ``tolerance_voxels`` (the discretisation margin), more where the hulls
+are noisier than that (``choose_tolerance``). A segment's candidate mask is the set
 of hull voxels consistent in every folded frame (frames where the segment's own core is
 mostly inconsistent are taken as a failed motion estimate and skipped, so one bad frame
 cannot erase a segment), restricted to the connected components that hold the segment's
@@ -29,6 +30,7 @@ Layout, one concept a module; each imports only those above it in this list:
 - ``consistency``: the voxel tests ``tolerance_table``, ``lands_inside``, ``_lands_well_inside`` and
   the cached consistency rows                                                    (imports none of these)
 - ``masks``: the candidate masks from the histories, cores, components, tie-break  (consistency)
+- ``tolerance``: the capture's tolerance from the hull noise (``choose_tolerance``)  (consistency, masks)
 - ``motions``: each segment's motion per frame, ``refine_history``                 (config, state, masks)
 - ``growth``: splits, segments found in unclaimed volume, their pruning            (state, masks, motions)
 - ``resolution``: ``_resolve`` and its terms (``CoverageFit``, ``_splat_corners``)  (consistency, masks)
@@ -80,11 +82,12 @@ from .state import (
     counts,
     start,
 )
+from .tolerance import choose_tolerance, warn_if_raised
 
 __all__ = [
     "AMBIGUOUS", "CoverageFit", "OUTSIDE", "REFINE_CHOICES", "Segment", "Segmentation", "SegmentationConfig",
     "SegmentationState", "UNASSIGNED", "counts", "finish", "fold_frame", "frame_order", "lands_inside",
-    "refine_history", "relabel", "start", "tolerance_table",
+    "choose_tolerance", "refine_history", "relabel", "start", "tolerance_table", "warn_if_raised",
     # private names, importable as before the split (tests reach some)
     "_add_segment", "_all_frames", "_allowed", "_components", "_connected_to", "_consistent_rows",
     "_core_distances", "_cores", "_discover_segments", "_estimate", "_face_neighbours", "_follow_splits",

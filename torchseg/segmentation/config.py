@@ -18,7 +18,14 @@ class SegmentationConfig:
     """Tunables of the volume segmentation stage."""
 
     tolerance_voxels: int = 1
-    """a moved voxel centre is inside when an occupied frame-k voxel centre is within this L-inf distance (voxels)"""
+    """a moved voxel centre is inside when an occupied frame-k voxel centre is within this L-inf distance (voxels):
+    the least tolerance, which the hull noise may raise (``noise_share``)"""
+    max_tolerance_voxels: int = 3
+    """the capture's tolerance grows from ``tolerance_voxels`` up to this while its hulls are noisier than it"""
+    noise_share: float = 0.005
+    """the tolerance grows while, in the median frame, the median segment with 3+ points has more than this share of
+    its voxels away from other segments outside the hull under its point-fitted motion, best nudged by half a voxel
+    (masks off by a pixel or two); 0: it never grows"""
     connectivity: int = 26
     """voxel connectivity (6, 18 or 26) joining a segment's consistent voxels to its seeds"""
     seed_radius_voxels: float = 1.5
@@ -67,10 +74,10 @@ class SegmentationConfig:
         check_choice("segmentation.refine_motions", self.refine_motions, REFINE_CHOICES)
         check_flag("segmentation.resolution_fractions", self.resolution_fractions)
         check_choice("segmentation.connectivity", self.connectivity, (6, 18, 26))
-        for name in ("tolerance_voxels", "min_region_voxels", "max_new_segments", "resolution_iterations",
-                     "resolution_max_frames", "chunk_bytes"):
+        for name in ("tolerance_voxels", "max_tolerance_voxels", "min_region_voxels", "max_new_segments",
+                     "resolution_iterations", "resolution_max_frames", "chunk_bytes"):
             check_number(f"segmentation.{name}", getattr(self, name), integer=True, minimum=0)
         for name in ("seed_radius_voxels", "min_core_consistency", "new_segment_volume", "new_segment_fraction",
                      "resolution_step", "resolution_smoothness", "resolution_proximity",
-                     "resolution_proximity_margin", "strict_share", "placement_distance"):
+                     "resolution_proximity_margin", "strict_share", "placement_distance", "noise_share"):
             check_number(f"segmentation.{name}", getattr(self, name), minimum=0)

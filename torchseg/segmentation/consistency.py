@@ -23,8 +23,12 @@ def tolerance_table(hull: torch.Tensor, tolerance: int) -> torch.Tensor:
     if tolerance <= 0:
         return hull
     t = int(tolerance)
-    padded = torch.nn.functional.pad(hull.float()[None, None], (t, t) * 3)
-    return torch.nn.functional.max_pool3d(padded, 2 * t, 1)[0, 0] > 0
+    volume = torch.nn.functional.pad(hull.float()[None, None], (t, t) * 3)
+    if t == 1:
+        return torch.nn.functional.max_pool3d(volume, 2, 1)[0, 0] > 0
+    for kernel in ((2 * t, 1, 1), (1, 2 * t, 1), (1, 1, 2 * t)):  # separable: 3 x 2t reads a voxel, not (2t)^3
+        volume = torch.nn.functional.max_pool3d(volume, kernel, 1)
+    return volume[0, 0] > 0
 
 
 def lands_inside(points: torch.Tensor, motions: RigidMotion, table: torch.Tensor, grid: VoxelGrid,
@@ -82,7 +86,7 @@ def _consistent_rows(state, config, strict: bool = False) -> torch.Tensor:
                 inside = _lands_well_inside(state, motions, frame, config)
             else:
                 inside = lands_inside(state.hull_points, motions, state.targets[frame], state.grid,
-                                      config.tolerance_voxels, config.chunk_bytes)
+                                      state.tolerance, config.chunk_bytes)
             for s, row in zip(rows, inside):
                 state.consistency[(state.segments[s].id, frame, strict)] = row
         for s in range(S):

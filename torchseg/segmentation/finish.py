@@ -11,12 +11,12 @@ import torch
 from ..motion import RigidMotion
 from ..motion_search import MotionSearchConfig
 from .config import AMBIGUOUS, OUTSIDE, UNASSIGNED, SegmentationConfig
-from .consistency import tolerance_table
 from .growth import _discover_segments, _follow_splits, _prune_pointless
 from .masks import _update_masks
 from .motions import _estimate
 from .resolution import _resolve
 from .state import Segmentation, SegmentationState, _scatter
+from .tolerance import choose_tolerance, warn_if_raised
 
 
 def fold_frame(state: SegmentationState, frame: int, hull: torch.Tensor, clusters: tuple[tuple[int, ...], ...],
@@ -35,11 +35,11 @@ def fold_frame(state: SegmentationState, frame: int, hull: torch.Tensor, cluster
     state.hulls[frame] = hull
     if occupancy is not None:
         state.occupancy[frame] = occupancy
-    state.targets[frame] = tolerance_table(hull, config.tolerance_voxels)
     _follow_splits(state, clusters, config, motion_config)
     state.folded.append(frame)
     for seg in state.segments:
         _estimate(state, seg, frame, config, motion_config)
+    choose_tolerance(state, frame, hull, config)  # from the hull noise the point-fitted motions see
     _update_masks(state, config)
     _prune_pointless(state, config)
     _discover_segments(state, config, motion_config)
@@ -52,6 +52,7 @@ def finish(state: SegmentationState, frames: int, config: SegmentationConfig) ->
     A frame not folded (none, unless the caller folded a subset) gets the motion of the
     nearest folded frame.
     """
+    warn_if_raised(state, config)
     S, F = len(state.segments), frames
     grid, dev = state.grid, state.ref_hull.device
     X, Y, Z = grid.shape

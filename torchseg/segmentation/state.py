@@ -60,6 +60,10 @@ class SegmentationState:
     """frame -> hull (X, Y, Z) bool of each folded frame"""
     targets: dict = field(default_factory=dict)
     """frame -> ``tolerance_table`` of that hull"""
+    tolerance: int = 1
+    """the tolerance (voxels) of those tables, the capture's (``choose_tolerance``)"""
+    noise: dict = field(default_factory=dict)
+    """frame -> its hull noise as ``choose_tolerance`` measured it (the share outside per tolerance), or None"""
     occupancy: dict = field(default_factory=dict)
     """frame -> (X, Y, Z) float fraction of each voxel inside the hull, the motion searches' target, where given"""
 

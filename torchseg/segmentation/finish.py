@@ -29,8 +29,9 @@ def fold_frame(state: SegmentationState, frame: int, hull: torch.Tensor, cluster
 
     Splits segments whose cluster split, estimates every segment's motion ref -> frame
     (started from its motion at the previously folded neighbour frame), refines it
-    against the segment's own voxels, updates the masks, and turns large unclaimed
-    regions into new segments without points.
+    against the segment's own voxels, sets the capture's tolerance from the hull noise
+    (``choose_tolerance``), updates the masks, and turns large unclaimed regions into new
+    segments without points.
     """
     state.hulls[frame] = hull
     if occupancy is not None:

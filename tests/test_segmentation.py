@@ -506,3 +506,64 @@ def test_tolerance_table_matches_the_window_it_stands_for():
             lo, hi = torch.tensor(j) - t, torch.tensor(j) + t - 1
             expect = bool(((occupied >= lo) & (occupied <= hi)).all(1).any())
             assert bool(table[tuple(j)]) == expect, (t, j)
+
+
+def _reduced_by_definition(state, config, core):
+    """The masks' reductions as they are defined, over every folded frame at once (the slow obvious way)."""
+    rows = segmentation._consistent_rows(state, config)  # (S, T, V)
+    count = core.sum(1)
+    share = (rows & core[:, None]).sum(-1) / count.clamp_min(1)[:, None]
+    accepted = ~((count[:, None] > 0) & (share < config.min_core_consistency))
+    keep = (rows | ~accepted[:, :, None]).all(1)
+    strict = (segmentation._consistent_rows(state, config, strict=True) | ~accepted[:, :, None]).all(1)
+    return keep, accepted, strict
+
+
+def test_masks_fold_frames_in_as_the_definition_over_every_frame():
+    """The masks' reductions over the accepted frames are kept from fold to fold and only extended by the new
+    frame; they match the reduction over every frame at once after each fold, after an early frame's motion
+    changes (bar B's frame 1 then fails its core and is no longer accepted), after a segment is removed, and
+    after the tolerance changes every frame's rows."""
+    from torchseg.segmentation.consistency import _consistent_in_accepted, _strict_in_accepted
+    from torchseg.segmentation.masks import _cores
+
+    _, _, hulls, _, _, _, _ = _sliding_bars(frames=6)
+    config = SegmentationConfig()
+    state, _, _, truth = _bars_state()
+    state.folded = [0]
+
+    def check():
+        core = _cores(state, config)
+        keep, accepted = _consistent_in_accepted(state, config, core)
+        want_keep, want_accepted, want_strict = _reduced_by_definition(state, config, core)
+        assert torch.equal(accepted, want_accepted) and torch.equal(keep, want_keep)
+        assert torch.equal(_strict_in_accepted(state, config, accepted), want_strict)
+        return accepted
+
+    for f in range(1, 4):
+        state.hulls[f] = hulls[f]
+        state.targets[f] = segmentation.tolerance_table(hulls[f], state.tolerance)
+        state.folded.append(f)
+        assert check().all()
+    kept = state.reduced[(state.segments[1].id, False)]
+    check()
+    assert state.reduced[(state.segments[1].id, False)][2] is not kept[2]  # a fresh result each call ...
+    assert all(a is b for a, b in zip(state.reduced[(state.segments[1].id, False)][0], kept[0]))  # ... same rows
+    b = state.segments[1]
+    eye = torch.eye(3, dtype=torch.float64)
+    segmentation._set_motion(state, b, 1, RigidMotion(eye, torch.tensor([0.0, 0.1, 0.0], dtype=torch.float64)), 0.0)
+    accepted = check()
+    assert not bool(accepted[1, 0]) and bool(accepted[1, 1:].all()) and bool(accepted[0].all())
+    state.tolerance = 2
+    for f in state.folded[1:]:
+        state.targets[f] = segmentation.tolerance_table(hulls[f], 2)
+    for key in [k for k in state.consistency if not k[2]]:
+        del state.consistency[key]
+    check()
+    removed = state.segments.pop(0)
+    state.masks = state.masks[1:]
+    from torchseg.segmentation.state import _forget
+
+    _forget(state, removed)
+    assert not any(k[0] == removed.id for k in [*state.consistency, *state.reduced])
+    check()

@@ -75,23 +75,94 @@ def _consistent_rows(state, config, strict: bool = False) -> torch.Tensor:
     """
     frames = state.folded[1:]
     S, V = len(state.segments), state.hull_points.shape[0]
+    _fill_rows(state, config, strict)
     out = torch.ones(S, len(frames), V, dtype=torch.bool, device=state.ref_hull.device)
-    todo = [(s, t) for s in range(S) for t in range(len(frames))
-            if (state.segments[s].id, frames[t], strict) not in state.consistency]
-    for t, frame in enumerate(frames):
-        rows = [s for s, tt in todo if tt == t]
-        if rows:
-            motions = RigidMotion.stack([state.segments[s].motions[frame] for s in rows])
-            if strict:
-                inside = _lands_well_inside(state, motions, frame, config)
-            else:
-                inside = lands_inside(state.hull_points, motions, state.targets[frame], state.grid,
-                                      state.tolerance, config.chunk_bytes)
-            for s, row in zip(rows, inside):
-                state.consistency[(state.segments[s].id, frame, strict)] = row
-        for s in range(S):
-            out[s, t] = state.consistency[(state.segments[s].id, frame, strict)]
+    for s, seg in enumerate(state.segments):
+        for t, frame in enumerate(frames):
+            out[s, t] = state.consistency[(seg.id, frame, strict)]
     return out
+
+
+def _fill_rows(state, config, strict: bool) -> None:
+    """Compute the consistency rows of ``state.consistency`` still missing (new frames, new or changed motions),
+    the segments of each frame in one batch."""
+    for frame in state.folded[1:]:
+        rows = [s for s, seg in enumerate(state.segments) if (seg.id, frame, strict) not in state.consistency]
+        if not rows:
+            continue
+        motions = RigidMotion.stack([state.segments[s].motions[frame] for s in rows])
+        if strict:
+            inside = _lands_well_inside(state, motions, frame, config)
+        else:
+            inside = lands_inside(state.hull_points, motions, state.targets[frame], state.grid,
+                                  state.tolerance, config.chunk_bytes)
+        for s, row in zip(rows, inside):
+            state.consistency[(state.segments[s].id, frame, strict)] = row
+
+
+def _consistent_in_accepted(state, config, core: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(S, V) bool: the voxels consistent in every folded frame that each segment accepted, and (S, T) bool: the
+    accepted frames, those where the segment keeps at least ``min_core_consistency`` of its ``core`` (S, V) (all,
+    for a segment without a core).
+
+    Folded incrementally: a segment's reduction over the frames before is kept (``state.reduced``) for as long as
+    their rows and its core are the same objects, so a fold costs the new frame's rows, not every frame's again.
+    """
+    _fill_rows(state, config, strict=False)
+    frames = state.folded[1:]
+    V = state.hull_points.shape[0]
+    keep = torch.ones(len(state.segments), V, dtype=torch.bool, device=state.ref_hull.device)
+    accepted = torch.ones(len(state.segments), len(frames), dtype=torch.bool)
+    for s, seg in enumerate(state.segments):  # a loop over segments (S ~ 10); voxels stay batched
+        rows = [state.consistency[(seg.id, f, False)] for f in frames]
+        count = int(core[s].sum())
+        old = state.reduced.get((seg.id, False))
+        n = _valid_prefix(old, rows, seg.core)
+        if n:
+            kept, ok = old[2].clone(), list(old[3][:n])
+        else:
+            kept, ok = torch.ones(V, dtype=torch.bool, device=keep.device), []
+        for row in rows[n:]:  # the share of the core kept, as a float32 ratio
+            ok.append(count == 0 or not bool((row & core[s]).sum() / count < config.min_core_consistency))
+            if ok[-1]:
+                kept &= row
+        state.reduced[(seg.id, False)] = (tuple(rows), seg.core, kept, tuple(ok))
+        keep[s] = kept
+        accepted[s] = torch.tensor(ok, dtype=torch.bool)
+    return keep, accepted.to(keep.device)
+
+
+def _strict_in_accepted(state, config, accepted: torch.Tensor) -> torch.Tensor:
+    """(S, V) bool: the voxels that pass the strict test in every frame each segment accepted (``accepted`` (S, T),
+    from ``_consistent_in_accepted``), folded incrementally as that is."""
+    _fill_rows(state, config, strict=True)
+    frames = state.folded[1:]
+    V = state.hull_points.shape[0]
+    out = torch.ones(len(state.segments), V, dtype=torch.bool, device=state.ref_hull.device)
+    for s, seg in enumerate(state.segments):
+        rows = [state.consistency[(seg.id, f, True)] for f in frames]
+        ok = tuple(accepted[s].tolist())
+        old = state.reduced.get((seg.id, True))
+        n = _valid_prefix(old, rows, ok)
+        kept = old[2].clone() if n else torch.ones(V, dtype=torch.bool, device=out.device)
+        for row, use in zip(rows[n:], ok[n:]):
+            if use:
+                kept &= row
+        state.reduced[(seg.id, True)] = (tuple(rows), ok, kept, ok)
+        out[s] = kept
+    return out
+
+
+def _valid_prefix(old, rows: list, key) -> int:
+    """How many frames of a kept reduction ``old`` (rows, key, reduced, accepted) still hold: all of its frames
+    when each row is still the same object and its key agrees (the same core object, or the accepted frames
+    a tuple of which starts with the kept one's), else 0."""
+    if old is None or len(old[0]) > len(rows) or any(a is not b for a, b in zip(old[0], rows)):
+        return 0
+    n = len(old[0])
+    if isinstance(key, tuple):
+        return n if key[:n] == old[1][:n] else 0
+    return n if key is old[1] else 0
 
 
 def _lands_well_inside(state, motions: RigidMotion, frame: int, config) -> torch.Tensor:

@@ -10,7 +10,7 @@ from ..labelling import label_counts
 from ..motion_search import region_near_points
 from .masks import _components, _update_masks
 from .motions import _estimate
-from .state import _add_segment
+from .state import _add_segment, _forget
 
 
 def _follow_splits(state, clusters, config, motion_config) -> None:
@@ -27,8 +27,7 @@ def _follow_splits(state, clusters, config, motion_config) -> None:
     state.masks = state.masks[rows]
     state.exclusive = None
     for seg in removed:
-        for k in [k for k in state.consistency if k[0] == seg.id]:
-            del state.consistency[k]
+        _forget(state, seg)
     for points in clusters:
         if points in by_points and by_points[points] in keep:
             continue
@@ -52,6 +51,8 @@ def _prune_pointless(state, config) -> None:
     keep = [s for s, seg in enumerate(state.segments) if seg.points or int(own[s].sum()) >= minimum / 2]
     if len(keep) == len(state.segments):
         return
+    for s in set(range(len(state.segments))) - set(keep):
+        _forget(state, state.segments[s])
     state.segments = [state.segments[s] for s in keep]
     state.masks = state.masks[keep]
     state.exclusive = None

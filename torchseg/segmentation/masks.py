@@ -10,7 +10,7 @@ import torch
 from ..errors import TorchsegWarning
 from ..labelling import components_with, connected_components, label_counts
 from ..motion_search import region_near_points
-from .consistency import _consistent_rows
+from .consistency import _consistent_in_accepted, _strict_in_accepted
 
 
 def _update_masks(state, config) -> None:
@@ -23,17 +23,13 @@ def _update_masks(state, config) -> None:
     state.exclusive = None
     if S == 0 or len(state.folded) < 2:
         return
-    rows = _consistent_rows(state, config)  # (S, T, V)
     frames = state.folded[1:]
     core = _cores(state, config)  # (S, V) voxels each segment should keep
-    core_count = core.sum(1)  # (S,)
-    frac = (rows & core[:, None]).sum(-1) / core_count.clamp_min(1)[:, None]  # (S, T) share of the core kept
-    accepted = ~((core_count[:, None] > 0) & (frac < config.min_core_consistency))  # (S, T)
+    keep, accepted = _consistent_in_accepted(state, config, core)  # (S, V), (S, T)
     masks = []
     for s, seg in enumerate(state.segments):  # a loop over segments (S ~ 10); voxels stay batched
         seg.skipped = {frames[t] for t in (~accepted[s]).nonzero()[:, 0].tolist()}
-        keep = (rows[s] | ~accepted[s, :, None]).all(0)
-        masks.append(_connected_to(state, keep, core[s], config))
+        masks.append(_connected_to(state, keep[s], core[s], config))
     state.masks = torch.stack(masks)
     state.exclusive = _tie_break(state, state.masks, core, accepted, config)
 
@@ -50,7 +46,7 @@ def _tie_break(state, masks: torch.Tensor, core: torch.Tensor, accepted: torch.T
     if config.strict_share > 0 and S > 1:
         contested = masks.sum(0) >= 2
         if bool(contested.any()):
-            strict = (_consistent_rows(state, config, strict=True) | ~accepted[:, :, None]).all(1)  # (S, V)
+            strict = _strict_in_accepted(state, config, accepted)  # (S, V)
             holds = masks & strict
             lose = masks & contested & ~strict & (holds.sum(0) >= 1)
             if bool(lose.any()):

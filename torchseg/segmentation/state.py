@@ -56,6 +56,8 @@ class SegmentationState:
     created: int = 0
     consistency: dict = field(default_factory=dict)
     """(segment id, frame, strict) -> (V,) bool cache of the tolerant and the strict consistency tests"""
+    reduced: dict = field(default_factory=dict)
+    """(segment id, strict) -> those rows folded over the accepted frames so far (``_consistent_in_accepted``)"""
     hulls: dict = field(default_factory=dict)
     """frame -> hull (X, Y, Z) bool of each folded frame"""
     targets: dict = field(default_factory=dict)
@@ -163,6 +165,14 @@ def _add_segment(state: SegmentationState, points: tuple[int, ...], origin=None)
     state.masks = torch.cat([state.masks, row])
     state.exclusive = None
     return seg
+
+
+def _forget(state: SegmentationState, seg: Segment) -> None:
+    """Drop what the caches hold of a segment that is removed (its consistency rows and their reductions)."""
+    for key in [k for k in state.consistency if k[0] == seg.id]:
+        del state.consistency[key]
+    for strict in (False, True):
+        state.reduced.pop((seg.id, strict), None)
 
 
 def _points(state, seg: Segment, frame: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -90,7 +90,9 @@ def _noise_shares(state, frame: int, hull: torch.Tensor, config) -> tuple[torch.
     enough = count >= MIN_WITNESSES
     if not bool(enough.any()):
         return None, {}
-    motions = _nudged(RigidMotion.stack([state.segments[s].motions[frame] for s in rows]), state.grid.voxel_size)
+    rows = [s for s, ok in zip(rows, enough.tolist()) if ok]
+    witnesses, count = witnesses[enough], count[enough]
+    fits = [_nudged(RigidMotion.stack([state.segments[s].motions[frame]]), state.grid.voxel_size) for s in rows]
     shares, tables = [], {}
     for tolerance in range(lo, hi):
         if shares and float(shares[-1]) <= config.noise_share:
@@ -99,10 +101,13 @@ def _noise_shares(state, frame: int, hull: torch.Tensor, config) -> tuple[torch.
             shares.append(shares[-1])
             continue
         tables[tolerance] = tolerance_table(hull, tolerance)
-        inside = lands_inside(state.hull_points, motions, tables[tolerance], state.grid, tolerance, config.chunk_bytes)
-        outside = (witnesses.repeat_interleave(len(NUDGES), 0) & ~inside).sum(1).view(len(rows), len(NUDGES))
-        share = outside.min(1).values / count.clamp_min(1)  # the best nudge of each segment's fit
-        shares.append(share[enough].median())
+        # each segment's nudged fits move only its own witnesses (a loop over segments, S ~ 10)
+        table = tables[tolerance]
+        outside = torch.stack([
+            (~lands_inside(state.hull_points[w], fit, table, state.grid, tolerance, config.chunk_bytes)).sum(1)
+            for w, fit in zip(witnesses, fits)])  # (K, len(NUDGES))
+        share = outside.min(1).values / count  # the best nudge of each segment's fit
+        shares.append(share.median())
     return torch.stack(shares), tables
 
 

@@ -18,7 +18,9 @@ does. Points the rigidity clustering left undecided are placed at the end by the
 segments' motions (``_place_points``).
 
 The state is kept per segment as its motion history; masks are recomputed from that
-history after each fold, from per-(segment, frame) consistency rows that are cached,
+history after each fold, from per-(segment, frame) consistency rows that are cached, and
+their reduction over each segment's accepted frames is kept and only extended by the new
+frame while those rows stand (a fold costs its own frame, not every folded frame again),
 so a cluster that splits or a segment found later (from unclaimed volume, with no
 observation points) joins the accumulation with its full history.
 
@@ -27,8 +29,8 @@ Layout, one concept a module; each imports only those above it in this list:
 - ``config``: ``SegmentationConfig``, ``REFINE_CHOICES``, the label values
 - ``state``: ``Segment``, ``SegmentationState`` (``start``, ``counts``), the result ``Segmentation``,
   the shared voxel helpers                                                       (config)
-- ``consistency``: the voxel tests ``tolerance_table``, ``lands_inside``, ``_lands_well_inside`` and
-  the cached consistency rows                                                    (imports none of these)
+- ``consistency``: the voxel tests ``tolerance_table``, ``lands_inside``, ``_lands_well_inside``,
+  the cached consistency rows and their kept reductions                          (imports none of these)
 - ``masks``: the candidate masks from the histories, cores, components, tie-break  (consistency)
 - ``tolerance``: the capture's tolerance from the hull noise (``choose_tolerance``)  (consistency, masks)
 - ``motions``: each segment's motion per frame, ``refine_history``                 (config, state, masks)

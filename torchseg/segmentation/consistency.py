@@ -1,6 +1,8 @@
 """The voxel-consistency tests: whether reference hull voxels moved by a segment's motion
 land inside a frame's hull, tolerantly (``tolerance_table``, ``lands_inside``) or well inside
-(``_lands_well_inside``, the tie-break's), and the cached per-(segment, frame) rows of them."""
+(``_lands_well_inside``, the tie-break's), the cached per-(segment, frame) rows of them, and the masks'
+reductions of those rows over each segment's accepted frames, extended fold by fold (``_consistent_in_accepted``,
+``_strict_in_accepted``)."""
 
 from __future__ import annotations
 

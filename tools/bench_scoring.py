@@ -90,7 +90,8 @@ def bench_scoring(sizes, use_compile: bool) -> None:
         for name, kwargs in (("nearest, eager", {}), ("nearest, compiled", {"backend": "compiled"})):
             if name.endswith("compiled") and not use_compile:
                 continue
-            seconds = timed(partial(score_rigid_motions, points, R, t, occ, ORIGIN, VOXEL, **kwargs))
+            # best of 5: a call takes 10-100 ms, where one page fault or a busy core shows
+            seconds = timed(partial(score_rigid_motions, points, R, t, occ, ORIGIN, VOXEL, **kwargs), 5)
             scores = score_rigid_motions(points, R, t, occ, ORIGIN, VOXEL, **kwargs)
             eager = scores if eager is None else eager
             # float32 against the float64 loop: a few points on cell faces may round apart

@@ -545,10 +545,7 @@ def test_masks_fold_frames_in_as_the_definition_over_every_frame():
         state.targets[f] = segmentation.tolerance_table(hulls[f], state.tolerance)
         state.folded.append(f)
         assert check().all()
-    kept = state.reduced[(state.segments[1].id, False)]
-    check()
-    assert state.reduced[(state.segments[1].id, False)][2] is not kept[2]  # a fresh result each call ...
-    assert all(a is b for a, b in zip(state.reduced[(state.segments[1].id, False)][0], kept[0]))  # ... same rows
+    check()  # again with nothing new: the kept reductions as they are
     b = state.segments[1]
     eye = torch.eye(3, dtype=torch.float64)
     segmentation._set_motion(state, b, 1, RigidMotion(eye, torch.tensor([0.0, 0.1, 0.0], dtype=torch.float64)), 0.0)

@@ -157,8 +157,8 @@ def _strict_in_accepted(state, config, accepted: torch.Tensor) -> torch.Tensor:
 
 def _valid_prefix(old, rows: list, key) -> int:
     """How many frames of a kept reduction ``old`` (rows, key, reduced, accepted) still hold: all of its frames
-    when each row is still the same object and its key agrees (the same core object, or the accepted frames
-    a tuple of which starts with the kept one's), else 0."""
+    when each of its rows is still the same object and the key agrees (the tolerant reduction's: the same core
+    object; the strict one's: accepted frames that begin with the kept ones), else 0."""
     if old is None or len(old[0]) > len(rows) or any(a is not b for a, b in zip(old[0], rows)):
         return 0
     n = len(old[0])

@@ -522,8 +522,8 @@ def _reduced_by_definition(state, config, core):
 def test_masks_fold_frames_in_as_the_definition_over_every_frame():
     """The masks' reductions over the accepted frames are kept from fold to fold and only extended by the new
     frame; they match the reduction over every frame at once after each fold, after an early frame's motion
-    changes (bar B's frame 1 then fails its core and is no longer accepted), after a segment is removed, and
-    after the tolerance changes every frame's rows."""
+    changes (bar B's frame 1 then fails its core and is no longer accepted), after the tolerance changes every
+    frame's tolerant rows (and frame 1 is accepted again), and after a segment is removed."""
     from torchseg.segmentation.consistency import _consistent_in_accepted, _strict_in_accepted
     from torchseg.segmentation.masks import _cores
 
@@ -548,15 +548,18 @@ def test_masks_fold_frames_in_as_the_definition_over_every_frame():
     check()  # again with nothing new: the kept reductions as they are
     b = state.segments[1]
     eye = torch.eye(3, dtype=torch.float64)
-    segmentation._set_motion(state, b, 1, RigidMotion(eye, torch.tensor([0.0, 0.1, 0.0], dtype=torch.float64)), 0.0)
+    # bar B's frame 1 two voxels off across the bar: its core falls outside at tolerance 1
+    segmentation._set_motion(state, b, 1, RigidMotion(eye, torch.tensor([0.04, 0.04, 0.0], dtype=torch.float64)), 0.0)
     accepted = check()
     assert not bool(accepted[1, 0]) and bool(accepted[1, 1:].all()) and bool(accepted[0].all())
+    # at tolerance 2 it keeps its core: frame 1 is accepted again, with the strict rows (not tied to the tolerance)
+    # unchanged, so the strict reduction must notice the accepted frames change
     state.tolerance = 2
     for f in state.folded[1:]:
         state.targets[f] = segmentation.tolerance_table(hulls[f], 2)
     for key in [k for k in state.consistency if not k[2]]:
         del state.consistency[key]
-    check()
+    assert check().all()
     removed = state.segments.pop(0)
     state.masks = state.masks[1:]
     from torchseg.segmentation.state import _forget

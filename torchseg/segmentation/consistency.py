@@ -6,6 +6,8 @@ reductions of those rows over each segment's accepted frames, extended fold by f
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from ..grid import VoxelGrid, nearest_index
@@ -105,66 +107,64 @@ def _fill_rows(state, config, strict: bool) -> None:
 def _consistent_in_accepted(state, config, core: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(S, V) bool: the voxels consistent in every folded frame that each segment accepted, and (S, T) bool: the
     accepted frames, those where the segment keeps at least ``min_core_consistency`` of its ``core`` (S, V) (all,
-    for a segment without a core).
-
-    Folded incrementally: a segment's reduction over the frames before is kept (``state.reduced``) for as long as
-    their rows and its core are the same objects, so a fold costs the new frame's rows, not every frame's again.
-    """
+    for a segment without a core). Extended fold by fold (``_and_over_accepted``); S >= 1."""
     _fill_rows(state, config, strict=False)
-    frames = state.folded[1:]
-    V = state.hull_points.shape[0]
-    keep = torch.ones(len(state.segments), V, dtype=torch.bool, device=state.ref_hull.device)
-    accepted = torch.ones(len(state.segments), len(frames), dtype=torch.bool)
+    keep, accepted = [], []
     for s, seg in enumerate(state.segments):  # a loop over segments (S ~ 10); voxels stay batched
-        rows = [state.consistency[(seg.id, f, False)] for f in frames]
-        count = int(core[s].sum())
-        old = state.reduced.get((seg.id, False))
-        n = _valid_prefix(old, rows, seg.core)
-        if n:
-            kept, ok = old[2].clone(), list(old[3][:n])
-        else:
-            kept, ok = torch.ones(V, dtype=torch.bool, device=keep.device), []
-        for row in rows[n:]:  # the share of the core kept, as a float32 ratio
-            ok.append(count == 0 or not bool((row & core[s]).sum() / count < config.min_core_consistency))
-            if ok[-1]:
-                kept &= row
-        state.reduced[(seg.id, False)] = (tuple(rows), seg.core, kept, tuple(ok))
-        keep[s] = kept
-        accepted[s] = torch.tensor(ok, dtype=torch.bool)
-    return keep, accepted.to(keep.device)
+        rows = [state.consistency[(seg.id, f, False)] for f in state.folded[1:]]
+        c, count = core[s], int(core[s].sum())
+
+        def keeps_core(t, row, c=c, count=count):  # the share of the core kept, as a float32 ratio
+            return count == 0 or not bool((row & c).sum() / count < config.min_core_consistency)
+
+        kept, ok = _and_over_accepted(state, (seg.id, False), rows, seg.core, keeps_core)
+        keep.append(kept)
+        accepted.append(torch.tensor(ok, dtype=torch.bool, device=kept.device))
+    return torch.stack(keep), torch.stack(accepted)
 
 
 def _strict_in_accepted(state, config, accepted: torch.Tensor) -> torch.Tensor:
     """(S, V) bool: the voxels that pass the strict test in every frame each segment accepted (``accepted`` (S, T),
-    from ``_consistent_in_accepted``), folded incrementally as that is."""
+    from ``_consistent_in_accepted``), extended fold by fold as that is; S >= 1."""
     _fill_rows(state, config, strict=True)
-    frames = state.folded[1:]
-    V = state.hull_points.shape[0]
-    out = torch.ones(len(state.segments), V, dtype=torch.bool, device=state.ref_hull.device)
+    keep = []
     for s, seg in enumerate(state.segments):
-        rows = [state.consistency[(seg.id, f, True)] for f in frames]
+        rows = [state.consistency[(seg.id, f, True)] for f in state.folded[1:]]
         ok = tuple(accepted[s].tolist())
-        old = state.reduced.get((seg.id, True))
-        n = _valid_prefix(old, rows, ok)
-        kept = old[2].clone() if n else torch.ones(V, dtype=torch.bool, device=out.device)
-        for row, use in zip(rows[n:], ok[n:]):
-            if use:
-                kept &= row
-        state.reduced[(seg.id, True)] = (tuple(rows), ok, kept, ok)
-        out[s] = kept
-    return out
+        keep.append(_and_over_accepted(state, (seg.id, True), rows, seg.core, lambda t, row, ok=ok: ok[t], ok)[0])
+    return torch.stack(keep)
 
 
-def _valid_prefix(old, rows: list, key) -> int:
-    """How many frames of a kept reduction ``old`` (rows, key, reduced, accepted) still hold: all of its frames
-    when each of its rows is still the same object and the key agrees (the tolerant reduction's: the same core
-    object; the strict one's: accepted frames that begin with the kept ones), else 0."""
-    if old is None or len(old[0]) > len(rows) or any(a is not b for a, b in zip(old[0], rows)):
-        return 0
-    n = len(old[0])
-    if isinstance(key, tuple):
-        return n if key[:n] == old[1][:n] else 0
-    return n if key is old[1] else 0
+class _Reduction(NamedTuple):
+    """A segment's rows ANDed over its accepted frames, kept between folds (``state.reduced``)."""
+
+    rows: tuple
+    core: torch.Tensor | None
+    accepted: tuple
+    kept: torch.Tensor
+
+
+def _and_over_accepted(state, key, rows: list, core, accept, given: tuple | None = None) -> tuple[torch.Tensor, tuple]:
+    """The AND (V,) of ``rows`` over the frames t that ``accept(t, row)`` takes, and which those are.
+
+    The reduction kept under ``key`` is only extended by the new rows while each of its rows is still the same
+    object, the segment's core the same object and the accepted frames ``given`` (if any) begin with its own;
+    otherwise it is made again from every row."""
+    old = state.reduced.get(key)
+    n = 0
+    if (old is not None and old.core is core and len(old.rows) <= len(rows)
+            and all(a is b for a, b in zip(old.rows, rows))
+            and (given is None or given[:len(old.rows)] == old.accepted)):
+        n = len(old.rows)
+    kept = old.kept.clone() if n else torch.ones(state.hull_points.shape[0], dtype=torch.bool,
+                                                  device=state.ref_hull.device)
+    ok = list(old.accepted) if n else []
+    for t in range(n, len(rows)):
+        ok.append(bool(accept(t, rows[t])))
+        if ok[-1]:
+            kept &= rows[t]
+    state.reduced[key] = _Reduction(tuple(rows), core, tuple(ok), kept)
+    return kept, tuple(ok)
 
 
 def _lands_well_inside(state, motions: RigidMotion, frame: int, config) -> torch.Tensor:

@@ -57,7 +57,7 @@ class SegmentationState:
     consistency: dict = field(default_factory=dict)
     """(segment id, frame, strict) -> (V,) bool cache of the tolerant and the strict consistency tests"""
     reduced: dict = field(default_factory=dict)
-    """(segment id, strict) -> those rows folded over the accepted frames so far (``_consistent_in_accepted``)"""
+    """(segment id, strict) -> its consistency rows ANDed over its accepted frames so far (``_and_over_accepted``)"""
     hulls: dict = field(default_factory=dict)
     """frame -> hull (X, Y, Z) bool of each folded frame"""
     targets: dict = field(default_factory=dict)

@@ -14,6 +14,7 @@ from torchseg.clustering import (
     _chi2_quantile_table,
     _fit_scores,
     _gls_score,
+    _JointSums,
     _Series,
     cluster_points,
     update_clusters,
@@ -232,6 +233,43 @@ def test_fit_scores_match_a_stacked_least_squares_reference():
             members = [a for a in range(12) if labels[a] == c and a != p]
             ref = numpy_gls(X.numpy(), present.numpy(), cov.numpy(), p, members, config.floor_variance)
             assert scores[p, c].item() == pytest.approx(ref, rel=1e-8, abs=1e-8)
+
+
+def test_joint_sums_kept_from_fold_to_fold_match_the_sums_over_every_frame():
+    """The joint test extends the sums of earlier folds by the new frames only: at every k, and for a member first
+    seen late, the same scores as summed over all k frames at once (float64: the expanded residual form loses
+    nothing measurable); a result folded on twice from one earlier state keeps each branch's sums apart."""
+    F = 9
+    X, truth = hinge(F=F, noise=0.001, seed=21)
+    g = torch.Generator().manual_seed(22)
+    present = torch.rand(F, 12, generator=g) > 0.25
+    present[:5, 7] = False  # a member first seen in frame 5
+    cov = random_covariances((F, 12), g)
+    tracks = dataclasses.replace(tracks_from_points3d(torch.where(present[..., None], X, float("nan")), sigma=0.001),
+                                 covariance=torch.where(present[..., None, None], cov, float("nan")))
+    config = ClusteringConfig()
+    p = torch.arange(12)
+    members = torch.stack([torch.where((truth == truth[i]) & (p != i), p, -1) for i in range(12)])
+    sums = _JointSums.following(None, tracks, (), tuple(range(F)), config)
+    kept = _Series.of(tracks, range(F), config, sums)
+    fresh = _Series.of(tracks, range(F), config)
+    for k in (1, 2, 5, 6, 9):
+        assert _gls_score(kept, k, p, members) == pytest.approx(_gls_score(fresh, k, p, members), rel=1e-9, abs=1e-9)
+        assert {e.k for e in sums.entries.values()} == {k}
+    # two branches from one state: each scores as the sums over its own frames
+    base = cluster_points(tracks, frames=[1, 2, 3])
+    branches = {last: update_clusters(base, tracks, last) for last in (4, 8)}
+    for last, branch in branches.items():
+        whole = cluster_points(tracks, frames=[1, 2, 3, last])
+        assert torch.equal(branch.labels, whole.labels) and torch.equal(branch.ambiguous, whole.ambiguous)
+        frames = (0, 1, 2, 3, last)
+        stored = _Series.of(tracks, frames, config, branch.joint_sums)  # at its own k, read from the sums alone
+        assert branch.joint_sums.entries
+        for key, entry in list(branch.joint_sums.entries.items()):
+            pk, mk = torch.tensor(key[:1]), torch.tensor([key[1:]])
+            got = _gls_score(stored, entry.k, pk, mk)
+            assert got == pytest.approx(_gls_score(_Series.of(tracks, frames, config), entry.k, pk, mk),
+                                        rel=1e-9, abs=1e-9)
 
 
 def test_fit_scores_are_calibrated_under_correlated_noise():

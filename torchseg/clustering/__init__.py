@@ -72,8 +72,8 @@ Layout, one concept a module; each imports only those above it in this list:
 - ``config``: ``ClusteringConfig``
 - ``result``: ``PointClusters``                                     (imports none of these)
 - ``evidence``: the pair evidence (``_Series``, ``_PairState``, ``_fold``, ``_ratio``,
-  ``_evidence``)                                                     (config)
-- ``joint_test``: the fit of a point to a cluster (``_fits``, ``_fit``, ``_gls_chi2``)
+  ``_evidence``) and the joint test's sums kept between folds (``_JointSums``)  (config)
+- ``joint_test``: the fit of a point to a cluster (``_fits``, ``_fit``, ``_gls_chi2``, ``_gls_sums``)
                                                                      (config, evidence)
 - ``partition``: the best partition (``_linkage``, ``_partition``) and the label
   bookkeeping (``_compact``, ``_canonical``)                         (config, evidence, joint_test)
@@ -84,9 +84,20 @@ Every name is importable from ``torchseg.clustering`` as before the split.
 """
 
 from .config import ClusteringConfig
-from .evidence import _chi2_quantile_table, _chi2_quantiles, _evidence, _fold, _link, _PairState, _ratio, _Series
+from .evidence import (
+    _chi2_quantile_table,
+    _chi2_quantiles,
+    _evidence,
+    _fold,
+    _JointSums,
+    _link,
+    _PairState,
+    _ratio,
+    _Series,
+    _Sums,
+)
 from .folding import _check_tracks, _frame, cluster_points, update_clusters
-from .joint_test import _apart, _fit, _fit_scores, _fits, _gls_chi2, _gls_score, _members, _undecided
+from .joint_test import _apart, _fit, _fit_scores, _fits, _gls_chi2, _gls_score, _gls_sums, _members, _undecided
 from .partition import _canonical, _compact, _dissolve, _linkage, _majority, _merge_rigid, _partition, _regroup
 from .result import PointClusters
 from .steps import _challenged, _form, _step
@@ -94,8 +105,8 @@ from .steps import _challenged, _form, _step
 __all__ = [
     "ClusteringConfig", "PointClusters", "cluster_points", "update_clusters",
     # private names, importable as before the split (tests reach some)
-    "_PairState", "_Series", "_apart", "_canonical", "_challenged", "_check_tracks", "_chi2_quantile_table",
-    "_chi2_quantiles", "_compact", "_dissolve", "_evidence", "_fit", "_fit_scores", "_fits", "_fold", "_form",
-    "_frame", "_gls_chi2", "_gls_score", "_link", "_linkage", "_majority", "_members", "_merge_rigid", "_partition",
-    "_ratio", "_regroup", "_step", "_undecided",
+    "_JointSums", "_PairState", "_Series", "_Sums", "_apart", "_canonical", "_challenged", "_check_tracks",
+    "_chi2_quantile_table", "_chi2_quantiles", "_compact", "_dissolve", "_evidence", "_fit", "_fit_scores", "_fits",
+    "_fold", "_form", "_frame", "_gls_chi2", "_gls_score", "_gls_sums", "_link",
+    "_linkage", "_majority", "_members", "_merge_rigid", "_partition", "_ratio", "_regroup", "_step", "_undecided",
 ]

@@ -7,6 +7,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -21,8 +22,8 @@ def _chi2_quantile_table(nu_max: int, sigmas: float) -> torch.Tensor:
     p = math.erfc(sigmas / math.sqrt(2))
     nu = torch.arange(1, nu_max + 1, dtype=torch.float64)
     hi = nu + 4 * sigmas * (2 * nu).sqrt() + 4 * sigmas**2
-    while bool((torch.special.gammaincc(nu / 2, hi / 2) > p).any()):
-        hi = hi * 2
+    while bool((low := torch.special.gammaincc(nu / 2, hi / 2) > p).any()):
+        hi = torch.where(low, hi * 2, hi)  # each bracket its own: a quantile does not depend on nu_max
     lo = torch.zeros_like(hi)
     for _ in range(100):  # bisection on the upper tail: 2^-100 of the bracket
         mid = (lo + hi) / 2
@@ -35,6 +36,42 @@ def _chi2_quantiles(nu_max: int, sigmas: float, device, dtype) -> torch.Tensor:
     return _chi2_quantile_table(max(nu_max, 1), float(sigmas)).to(device=device, dtype=dtype)
 
 
+class _Sums(NamedTuple):
+    """The joint test's sums of one point against one member layout over the first ``k`` folded frames: the
+    precisions A (M, M), b (M,) = sum P delta, c () = sum delta P delta, the first observed distances ref (M,),
+    which members were ever observed (M,) and the observed distances n ()."""
+
+    k: int
+    A: torch.Tensor
+    b: torch.Tensor
+    c: torch.Tensor
+    ref: torch.Tensor
+    seen: torch.Tensor
+    n: torch.Tensor
+
+
+@dataclass(frozen=True)
+class _JointSums:
+    """The joint test's sums (``_Sums``) per point and member layout, key (p, *members), kept from fold to fold: a
+    fold adds its own frame, where the test over k frames would otherwise sum all k again. Valid for the tracks
+    ``points`` folded in the order ``frames``; entries are replaced, never changed, so that an earlier result
+    folded on differently keeps its own."""
+
+    points: torch.Tensor
+    frames: tuple[int, ...]
+    floor_var: float
+    entries: dict[tuple[int, ...], _Sums]
+
+    @classmethod
+    def following(cls, earlier: _JointSums | None, tracks: Tracks, done: tuple[int, ...], frames: tuple[int, ...],
+                  config: ClusteringConfig) -> _JointSums:
+        """The sums for folding ``frames`` (the folded ``done`` first): ``earlier``'s, where it was kept for the
+        same tracks, the same folded frames and the same floor variance, else none yet."""
+        same = (earlier is not None and earlier.points is tracks.points and earlier.frames == done
+                and earlier.floor_var == config.floor_variance)
+        return cls(tracks.points, frames, config.floor_variance, dict(earlier.entries) if same else {})
+
+
 @dataclass(frozen=True)
 class _Series:
     """The tracks over the folded frames, in folding order: points (k, N, 3) zero where absent,
@@ -44,14 +81,16 @@ class _Series:
     cov: torch.Tensor
     present: torch.Tensor
     floor_var: float
+    sums: _JointSums | None = None
+    """The joint test's sums kept from earlier folds of these frames (None: summed over every frame)."""
 
     @classmethod
-    def of(cls, tracks: Tracks, frames, config: ClusteringConfig) -> _Series:
+    def of(cls, tracks: Tracks, frames, config: ClusteringConfig, sums: _JointSums | None = None) -> _Series:
         idx = torch.tensor(list(frames), dtype=torch.long, device=tracks.device)
         pres = tracks.present[idx]
         X = torch.where(pres[..., None], tracks.points[idx], 0.0)
         cov = torch.where(pres[..., None, None], tracks.covariances()[idx], 0.0)
-        return cls(X, cov, pres, config.floor_variance)
+        return cls(X, cov, pres, config.floor_variance, sums)
 
     def pairs(self, t: slice, i: torch.Tensor, j: torch.Tensor):
         """Distances d, variances s^2 and presence of pairs (i, j) (any equal shapes, -1 for none)

@@ -11,7 +11,7 @@ import torch
 from ..errors import ShapeError
 from ..triangulation import Tracks
 from .config import ClusteringConfig
-from .evidence import _chi2_quantiles, _evidence, _fold, _link, _PairState, _Series
+from .evidence import _chi2_quantiles, _evidence, _fold, _JointSums, _link, _PairState, _Series
 from .joint_test import _fit
 from .partition import _canonical, _majority
 from .result import PointClusters
@@ -81,9 +81,10 @@ def update_clusters(
     labels = clusters.labels.to(dev)
     state = _PairState(*(getattr(clusters, k).to(dev, dt if k != "pair_frames" else None) for k in _PairState.FIELDS))
     all_frames = (*clusters.frames, *frames)
-    series = _Series.of(tracks, all_frames, config)
-    # the joint test has up to k frames x N members of degrees of freedom
-    quantiles = _chi2_quantiles(len(all_frames) * max(N, 1), config.threshold_sigmas, dev, dt)
+    sums = _JointSums.following(clusters.joint_sums, tracks, clusters.frames, all_frames, config)
+    series = _Series.of(tracks, all_frames, config, sums)
+    # the joint test has up to k frames x N members of degrees of freedom: one table for every fold of these tracks
+    quantiles = _chi2_quantiles(F * max(N, 1), config.threshold_sigmas, dev, dt)
 
     per_frame = max(1, config.chunk_bytes // max(1, 48 * N * N * tracks.points.element_size()))
     link = _link(state.ratio, torch.isfinite(state.anchor))
@@ -123,6 +124,8 @@ def update_clusters(
             max_dev[r, c], max_ratio[r, c], present[r, c] = ev
     decided = labels >= 0
     fit, together = _fit(link, labels, decided, series, k, quantiles, config)
+    for key in [key for key, e in sums.entries.items() if e.k < k]:  # the sums no test of the last fold used
+        del sums.entries[key]
     own = labels[:, None] == torch.arange(fit.shape[1], device=dev)
     ambiguous = torch.where(decided, ((fit <= 1) & together & ~own).any(1), torch.isfinite(link).any(1))
     return PointClusters(
@@ -130,7 +133,7 @@ def update_clusters(
         max_deviation=max_dev, max_ratio=max_ratio, members_present=present, anchor=state.anchor,
         anchor_var=state.anchor_var, ratio=state.ratio, point_ids=tracks.point_ids,
         pair_frames=state.pair_frames, pair_weight=state.pair_weight, pair_offset=state.pair_offset,
-        pair_square=state.pair_square,
+        pair_square=state.pair_square, joint_sums=sums,
     )
 
 

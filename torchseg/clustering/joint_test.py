@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 
 from .config import ClusteringConfig
-from .evidence import _ratio, _Series
+from .evidence import _ratio, _Series, _Sums
 
 
 def _members(labels: torch.Tensor, G: int) -> torch.Tensor:
@@ -104,13 +104,59 @@ def _gls_score(series: _Series, k: int, p: torch.Tensor, members: torch.Tensor) 
 
 def _gls_chi2(series: _Series, k: int, p: torch.Tensor, members: torch.Tensor):
     """(Q,) the joint chi-square of points p (Q,) against member sets (Q, M) (-1 padded) over k
-    frames, and its (Q,) degrees of freedom (observed distances less the M constants fitted)."""
-    t = slice(0, k)
+    frames, and its (Q,) degrees of freedom (observed distances less the M constants fitted).
+
+    With ``series.sums`` the sums of earlier folds are extended by the frames after them only,
+    and kept for the next fold; the chi-square is then ``c - 2 level b + level A level``, the
+    residual form expanded.
+    """
+    Q, M = members.shape
+    sums = series.sums
+    keys = [tuple(row) for row in torch.cat([p[:, None], members], 1).tolist()] if sums is not None else []
+    kept = [sums.entries.get(key) for key in keys] if sums is not None else [None] * Q
+    kept = [e if e is not None and e.k <= k else None for e in kept]
+    start = torch.tensor([0 if e is None else e.k for e in kept], dtype=torch.long)
+    A = torch.zeros(Q, M, M, dtype=series.X.dtype, device=series.X.device)
+    b, ref = A.new_zeros(Q, M), A.new_zeros(Q, M)
+    c = A.new_zeros(Q)
+    seen = torch.zeros(Q, M, dtype=torch.bool, device=A.device)
+    n = torch.zeros(Q, dtype=torch.long, device=A.device)
+    rows = [q for q, e in enumerate(kept) if e is not None]
+    if rows:
+        idx = torch.tensor(rows, device=A.device)
+        for name, out in (("A", A), ("b", b), ("c", c), ("ref", ref), ("seen", seen), ("n", n)):
+            out[idx] = torch.stack([getattr(kept[q], name) for q in rows])
+    for s0 in sorted(set(start.tolist()) - {k}):  # the frames after each group's sums (0 for no sums)
+        q = (start == s0).nonzero().squeeze(1).to(A.device)
+        dA, db, dc, ref[q], seen[q], dn = _gls_sums(series, s0, k, p[q], members[q], ref[q], seen[q])
+        A[q] += dA
+        b[q] += db
+        c[q] += dc
+        n[q] += dn
+    # members never observed: a decoupled unknown
+    level = torch.linalg.solve(A + torch.diag_embed((~seen).to(A.dtype)), b)  # (Q, M) the constant distances
+    chi2 = c - 2 * (level * b).sum(1) + torch.einsum("qm,qmn,qn->q", level, A, level)
+    if sums is not None:
+        for q, key in enumerate(keys):
+            sums.entries[key] = _Sums(k, A[q], b[q], c[q], ref[q], seen[q], n[q])
+    return chi2.clamp_min(0), n - seen.sum(1)
+
+
+def _gls_sums(series: _Series, s0: int, k: int, p: torch.Tensor, members: torch.Tensor, ref: torch.Tensor,
+              seen: torch.Tensor):
+    """The joint test's sums of points p (Q,) against member sets (Q, M) over frames s0..k-1: sum P (Q, M, M),
+    sum P delta (Q, M), sum delta P delta (Q,), the first observed distances (Q, M) (``ref`` where ``seen``
+    before s0), which members are observed by k (Q, M) and the observed distances (Q,).
+
+    P is the precision of each frame's observed distances of p to its members, whose covariance
+    ``U Sigma_p U^T + diag(s_m^2)`` p's own noise makes non-diagonal; delta a distance less the member's first.
+    """
+    t = slice(s0, k)
     X, cov, pres = series.X[t], series.cov[t], series.present[t]
     valid = members >= 0
     mem = members.clamp_min(0)
-    obs = pres[:, p, None] & pres[:, mem] & valid  # (k, Q, M)
-    diff = X[:, p, None, :] - X[:, mem]  # (k, Q, M, 3)
+    obs = pres[:, p, None] & pres[:, mem] & valid  # (m, Q, M)
+    diff = X[:, p, None, :] - X[:, mem]  # (m, Q, M, 3)
     d = diff.norm(dim=-1)
     u = diff / d.clamp_min(torch.finfo(d.dtype).tiny)[..., None]
     shared = torch.einsum("tqmi,tqij,tqnj->tqmn", u, cov[:, p], u)  # p's noise, common to all its distances
@@ -121,15 +167,10 @@ def _gls_chi2(series: _Series, k: int, p: torch.Tensor, members: torch.Tensor):
     P = torch.where(pair, torch.linalg.inv(torch.where(pair, S, eye)), 0.0)  # precision of the observed block
     # offsets from the first observed distance of each member (float32 accuracy)
     first = obs.to(torch.uint8).argmax(0)  # (Q, M)
-    ref = d.gather(0, first[None]).squeeze(0)
+    ref = torch.where(seen, ref, d.gather(0, first[None]).squeeze(0))
     delta = torch.where(obs, d - ref, 0.0)
-    seen = obs.any(0)
-    A = P.sum(0) + torch.diag_embed((~seen).to(P.dtype))  # members never observed: a decoupled unknown
-    b = torch.einsum("tqmn,tqn->qm", P, delta)
-    level = torch.linalg.solve(A, b)  # (Q, M) the constant distances (minus ref) that fit best
-    r = torch.where(obs, delta - level, 0.0)
-    chi2 = torch.einsum("tqm,tqmn,tqn->q", r, P, r)
-    return chi2, obs.sum((0, 2)) - seen.sum(1)
+    Pd = torch.einsum("tqmn,tqn->tqm", P, delta)
+    return (P.sum(0), Pd.sum(0), (delta * Pd).sum((0, 2)), ref, seen | obs.any(0), obs.sum((0, 2)))
 
 
 def _undecided(series: _Series, k: int, labels: torch.Tensor, fits: torch.Tensor, quantiles,

@@ -3,7 +3,7 @@ evidence and the pair state further updates continue from."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import torch
 
@@ -52,6 +52,8 @@ class PointClusters:
     pair_weight: torch.Tensor | None = None
     pair_offset: torch.Tensor | None = None
     pair_square: torch.Tensor | None = None
+    joint_sums: object | None = field(default=None, compare=False, repr=False)
+    """The joint test's sums over these frames (``evidence._JointSums``), which the next update extends."""
 
     @property
     def reference_frame(self) -> int:

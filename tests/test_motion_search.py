@@ -16,9 +16,11 @@ from torchseg.motion_search import (
     region_near_points,
     robust_kabsch,
     score_motion,
+    search_free,
     so3_grid,
     track_motions,
 )
+from torchseg.motion_search.scorer import _Scorer
 
 DEG = math.pi / 180
 
@@ -171,6 +173,26 @@ def test_toy_tracks_20_degrees_per_frame(toy, count):
     assert float(rotation_angle(truth.R[1] @ truth.R[0].T)) == pytest.approx(20 * DEG, abs=1e-4)
     assert float(rot.max()) < 1 * DEG and float(trans.max()) < 5e-3
     assert float(scores.min()) > 0.9
+
+
+def test_free_search_screen_lands_where_the_exhaustive_coarse_search_does(toy):
+    """The 6-D search scores its candidates on a quarter of the coarse points first and only the best
+    ``screen_keep`` on all of them: from a resting start, every frame's motion as with every candidate
+    on all the coarse points, and on the truth."""
+    hulls, truth, _ = toy
+    region = TOY_GRID.centres()[hulls[0] >= 0.5]
+    screened = MotionSearchConfig(local_radius_deg=25.0, translation_radius=2.0)
+    exhaustive = MotionSearchConfig(local_radius_deg=25.0, translation_radius=2.0, screen_keep=10**9)
+    start = RigidMotion.identity()
+    for k in range(1, 3):
+        scorer = _Scorer.build(region, hulls[k], TOY_GRID, screened, ref_hull=hulls[0])
+        assert scorer.screen.count * 3 < scorer.sub.count  # the screen is a subsample
+        found = [search_free(_Scorer.build(region, hulls[k], TOY_GRID, c, ref_hull=hulls[0]), start, c)
+                 for c in (screened, exhaustive)]
+        assert torch.allclose(found[0].R, found[1].R, atol=1e-5) and torch.allclose(found[0].t, found[1].t, atol=1e-6)
+        rot, trans = motion_error(found[0], truth[k], region.mean(0))
+        assert float(rot) < 1 * DEG and float(trans) < 5e-3
+        start = found[0]
 
 
 def test_toy_binary_hull_limit_is_a_few_degrees():

@@ -54,6 +54,9 @@ class MotionSearchConfig:
     """0 points: translations up to this far from the initial guess, in voxels, per axis."""
     translation_step: float = 1.0
     """0 points: grid step of that translation search, in voxels."""
+    screen_keep: int = 64
+    """0 points: the candidates of that search, scored first on a quarter of the coarse points, of which this many
+    best are scored on all of them (the rest can only win by less than that subsample's noise)."""
     refine_rotation_step_deg: float = 2.0
     """``refine_motion``: first rotation step of its stencil."""
     refine_translation_step: float = 0.5
@@ -91,7 +94,7 @@ class MotionSearchConfig:
         for name in ("local_radius_deg", "translation_radius", "fallback_score", "shell_weight", "fine_blur_voxels"):
             check_number(f"motion.{name}", getattr(self, name), minimum=0, expected="a number >= 0")
         for name in ("chunk_bytes", "block_evaluations", "coarse_max_points", "so3_grid_size", "refine_starts",
-                     "stencil_iterations", "subvoxel_max_points", "subvoxel_factor"):
+                     "screen_keep", "stencil_iterations", "subvoxel_max_points", "subvoxel_factor"):
             check_number(f"motion.{name}", getattr(self, name), integer=True, minimum=1)
         check_flag("motion.track_region", self.track_region)
         check_number("motion.shell_voxels", self.shell_voxels, integer=True, minimum=0)

@@ -39,13 +39,9 @@ class _Scorer:
         prepare = OccupancyTarget.cached if band is None else OccupancyTarget
         coarse = prepare(target, grid.origin, grid.voxel_size, dtype=dtype)
         self.full = coarse.region(points, weights, values)
-        V = points.shape[0]
-        stride = -(-V // config.coarse_max_points) if V else 1
-        if stride == 1:
-            self.sub = self.full
-        else:  # a subsample of the points ``full`` checked
-            self.sub = coarse.region(points[::stride], None if weights is None else weights[::stride],
-                                     values[::stride], validate=False)
+        self.sub = _subsample(coarse, self.full, points, weights, values, config.coarse_max_points)
+        # the first screen of the largest candidate sets (6-D): a quarter of the coarse points
+        self.screen = _subsample(coarse, self.sub, points, weights, values, max(1, config.coarse_max_points // 4))
         # fractions are already smooth below the voxel size; blurring them only loses detail
         sigma = config.fine_blur_voxels if target.dtype == torch.bool else 0.0
         if sigma > 0:
@@ -89,6 +85,14 @@ class _Scorer:
     def coarse(self, motion: RigidMotion) -> torch.Tensor:
         return self._score(self.sub, motion, self.config.score_mode)
 
+    def screened(self, motion: RigidMotion, keep: int) -> torch.Tensor:
+        """The index of the best ``coarse`` score among the ``keep`` best of a coarser subsample (``screen``)."""
+        if self.screen is self.sub or motion.batch_shape[0] <= keep:
+            return self.coarse(motion).argmax()
+        # in candidate order, so that ties go to the first candidate (nearest the guess) as with argmax
+        top = self._score(self.screen, motion, self.config.score_mode).topk(keep).indices.sort().values
+        return top[self.coarse(RigidMotion(motion.R[top], motion.t[top])).argmax()]
+
     def fine(self, motion: RigidMotion) -> torch.Tensor:
         return self._score(self.fine_region, motion, self.config.fine_mode)
 
@@ -100,6 +104,17 @@ class _Scorer:
         if inits.batch_shape[0] == 1:
             return inits[0]
         return _pick(inits, self.fine(inits).argmax())
+
+
+def _subsample(target, whole, points, weights, values, most: int):
+    """``whole`` (the region of all ``points``) where it has at most ``most`` points, else the region of an even
+    subsample of them (already checked with ``whole``)."""
+    V = points.shape[0]
+    stride = -(-V // most) if V else 1
+    if stride == 1:
+        return whole
+    return target.region(points[::stride], None if weights is None else weights[::stride], values[::stride],
+                         validate=False)
 
 
 def _blur(occupancy: torch.Tensor, sigma: float, dtype: torch.dtype) -> torch.Tensor:

@@ -93,7 +93,8 @@ def search_free(scorer: _Scorer, init: RigidMotion, config: MotionSearchConfig) 
     centre = init.apply(scorer.centroid[None])[0]
     R = (E @ init.R).repeat_interleave(T, 0)  # (M*T, 3, 3)
     t = (E @ (init.t - centre) + centre).repeat_interleave(T, 0) + shift.repeat(M, 1)
-    best = _pick(RigidMotion(R, t), scorer.coarse(RigidMotion(R, t)).argmax())
+    # coarse to fine: every candidate on a quarter of the coarse points, the best of them on all of those
+    best = _pick(RigidMotion(R, t), scorer.screened(RigidMotion(R, t), config.screen_keep))
     return _stencil_free(scorer, best, step / 2, config.translation_step / 2 * vs, config)
 
 

@@ -15,9 +15,7 @@ import argparse
 import time
 from functools import partial
 
-import cc3d
 import numpy as np
-import scipy.ndimage as ndi
 import torch
 
 from torchseg.labelling import connected_components
@@ -107,6 +105,9 @@ def main() -> None:
         help="wall time, or this process's CPU time (steadier on a shared machine; fair only with 1 thread)",
     )
     args = parser.parse_args()
+    import cc3d  # the references, imported here: the volumes above serve other benchmarks without them
+    import scipy.ndimage as ndi
+
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     if args.threads > 0:
         torch.set_num_threads(args.threads)

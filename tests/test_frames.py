@@ -1,6 +1,9 @@
 """Frame ranges (``--frames``, ``--reference``, ``scene.slice_frames``) and the thread count of a run."""
 
 import json
+import subprocess
+import sys
+import time
 
 import pytest
 import torch
@@ -113,16 +116,41 @@ def test_threads_from_the_free_cores(monkeypatch):
         threads.choose_threads(-1)
 
 
-def test_busy_cores_count_the_load_or_what_runs_now(monkeypatch, tmp_path):
-    monkeypatch.setattr(threads.os, "getloadavg", lambda: (0.5, 0.0, 0.0))
-    assert threads.busy_cores() >= 0.5  # this machine's /proc/loadavg, if any, may count more
+def test_busy_cores_sample_the_cpu_time_now_or_count_what_runs(monkeypatch, tmp_path):
+    """The busy cores are the other processes' CPU time over a short sample (not the lagging 1-minute
+    load average, which still counts a run that ended), or the processes runnable now when more."""
+    hz = threads.os.sysconf("SC_CLK_TCK")
+    ticks = iter([1000, 1000 + int(1.5 * hz)])  # 1.5 s of busy cores over 1 s, 0.25 s of it this process's
+    own = iter([2.0, 2.25])
+    clock = iter([10.0, 11.0])
+    monkeypatch.setattr(threads, "_busy_ticks", lambda: next(ticks))
+    monkeypatch.setattr(threads, "_own_seconds", lambda: next(own))
+    monkeypatch.setattr(threads.time, "monotonic", lambda: next(clock))
+    monkeypatch.setattr(threads.time, "sleep", lambda seconds: None)
+    monkeypatch.setattr(threads, "_own_running", lambda: 1)
+    monkeypatch.setattr(threads.os, "getloadavg", lambda: (5.5, 0.0, 0.0))  # not used where /proc/stat is read
     fake = tmp_path / "loadavg"
-    fake.write_text("0.50 0.40 0.30 4/321 12345\n")  # 4 runnable now, this process one of them
+    fake.write_text("5.50 0.40 0.30 1/321 12345\n")  # only this process runnable now
     real_path = threads.Path
     monkeypatch.setattr(threads, "Path", lambda p: fake if p == "/proc/loadavg" else real_path(p))
+    assert threads.busy_cores() == pytest.approx(1.25)
+    fake.write_text("0.50 0.40 0.30 4/321 12345\n")  # 4 runnable now, this process one of them
+    monkeypatch.setattr(threads, "_sampled_busy", lambda seconds: 0.5)
     assert threads.busy_cores() == 3.0
-    monkeypatch.setattr(threads.os, "getloadavg", lambda: (5.5, 0.0, 0.0))
+    monkeypatch.setattr(threads, "_sampled_busy", lambda seconds: None)  # no /proc/stat: the load average
     assert threads.busy_cores() == 5.5
+
+
+def test_busy_cores_see_a_process_that_spins():
+    if threads._busy_ticks() is None:
+        pytest.skip("no /proc/stat here")
+    spin = subprocess.Popen([sys.executable, "-c", "import time\nend = time.time() + 3\nwhile time.time() < end: pass"])
+    try:
+        time.sleep(0.5)  # past its start-up
+        assert threads._sampled_busy(0.5) >= 0.5
+    finally:
+        spin.kill()
+        spin.wait()
 
 
 def test_threads_setting():

@@ -20,6 +20,7 @@
 from __future__ import annotations
 
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -179,7 +180,10 @@ def physical_model(kin: Kinematics, motions, resolved: torch.Tensor, grid: Voxel
     if len(meshes) != len(kin.ids):
         raise ShapeError(f"meshes: expected {len(kin.ids)} meshes (one per segment), got {len(meshes)}")
     inertials = voxel_inertials(resolved, grid, kin.ids, config.density)
-    shapes = [convex_pieces(m, config.collision, config.collision_pieces, config.collision_threshold) for m in meshes]
+    # the decompositions (seconds each) side by side on the run's threads: CoACD releases the GIL; order kept
+    with ThreadPoolExecutor(max(1, min(len(meshes), torch.get_num_threads()))) as pool:
+        shapes = list(pool.map(lambda m: convex_pieces(m, config.collision, config.collision_pieces,
+                                                       config.collision_threshold), meshes))
     paths = [[f"collision/{sid}_{k}.{config.mesh_format}" for k in range(len(sh.pieces))]
              for sid, sh in zip(kin.ids, shapes)]
     values = joint_values(kin, motions)

@@ -64,8 +64,11 @@ class GroundTruth:
         multi = (count > 1).nonzero().squeeze(1)
         if len(multi):
             pts = centres[multi].numpy()
-            depth = np.stack([trimesh.proximity.signed_distance(m, pts) for m in self.meshes])  # (S, M)
-            depth[~inside[:, multi].numpy()] = -np.inf
+            held = inside[:, multi].numpy()  # (S, M): a mesh's depth is wanted only where it holds the voxel
+            depth = np.full(held.shape, -np.inf)
+            for s, mesh in enumerate(self.meshes):
+                if held[s].any():
+                    depth[s, held[s]] = trimesh.proximity.signed_distance(mesh, pts[held[s]])
             label[multi] = torch.from_numpy(depth.argmax(0)) + 1
         return label.reshape(grid.shape)
 

@@ -103,10 +103,13 @@ def _busy_ticks() -> int | None:
         usable = None
     total, found = 0, False
     for line in lines:
-        name, *fields = line.split()
+        name, *fields = line.split() or [""]
         if not (name.startswith("cpu") and name[3:].isdigit()) or (usable is not None and int(name[3:]) not in usable):
             continue
-        user, nice, system, _idle, _iowait, irq, softirq, steal = (int(v) for v in (fields + ["0"] * 8)[:8])
+        try:
+            user, nice, system, _idle, _iowait, irq, softirq, steal = (int(v) for v in (fields + ["0"] * 8)[:8])
+        except ValueError:  # not the layout of proc(5): unknown
+            return None
         total += user + nice + system + irq + softirq + steal
         found = True
     return total if found else None

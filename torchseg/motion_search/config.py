@@ -55,8 +55,8 @@ class MotionSearchConfig:
     translation_step: float = 1.0
     """0 points: grid step of that translation search, in voxels."""
     screen_keep: int = 64
-    """0 points: the candidates of that search, scored first on a quarter of the coarse points, of which this many
-    best are scored on all of them (the rest can only win by less than that subsample's noise)."""
+    """0 points: that search scores its candidates on a quarter of the coarse points first and this many best of
+    them on all (on the procedural family's held-out scenes every result as with all candidates on all points)."""
     refine_rotation_step_deg: float = 2.0
     """``refine_motion``: first rotation step of its stencil."""
     refine_translation_step: float = 0.5

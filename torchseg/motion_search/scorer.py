@@ -40,8 +40,8 @@ class _Scorer:
         coarse = prepare(target, grid.origin, grid.voxel_size, dtype=dtype)
         self.full = coarse.region(points, weights, values)
         self.sub = _subsample(coarse, self.full, points, weights, values, config.coarse_max_points)
-        # the first screen of the largest candidate sets (6-D): a quarter of the coarse points
-        self.screen = _subsample(coarse, self.sub, points, weights, values, max(1, config.coarse_max_points // 4))
+        self._screen_inputs = (coarse, points, weights, values)  # the 6-D search's first screen, made when asked
+        self._screen = None
         # fractions are already smooth below the voxel size; blurring them only loses detail
         sigma = config.fine_blur_voxels if target.dtype == torch.bool else 0.0
         if sigma > 0:
@@ -85,9 +85,18 @@ class _Scorer:
     def coarse(self, motion: RigidMotion) -> torch.Tensor:
         return self._score(self.sub, motion, self.config.score_mode)
 
+    @property
+    def screen(self):
+        """The region on a quarter of the coarse points: the first screen of the largest candidate sets (6-D)."""
+        if self._screen is None:
+            coarse, points, weights, values = self._screen_inputs
+            self._screen = _subsample(coarse, self.sub, points, weights, values,
+                                      max(1, self.config.coarse_max_points // 4))
+        return self._screen
+
     def screened(self, motion: RigidMotion, keep: int) -> torch.Tensor:
         """The index of the best ``coarse`` score among the ``keep`` best of a coarser subsample (``screen``)."""
-        if self.screen is self.sub or motion.batch_shape[0] <= keep:
+        if motion.batch_shape[0] <= keep or self.screen is self.sub:
             return self.coarse(motion).argmax()
         # in candidate order, so that ties go to the first candidate (nearest the guess) as with argmax
         top = self._score(self.screen, motion, self.config.score_mode).topk(keep).indices.sort().values

@@ -67,8 +67,8 @@ class GroundTruth:
             held = inside[:, multi].numpy()  # (S, M): a mesh's depth is wanted only where it holds the voxel
             depth = np.full(held.shape, -np.inf)
             for s, mesh in enumerate(self.meshes):
-                if held[s].any():
-                    depth[s, held[s]] = trimesh.proximity.signed_distance(mesh, pts[held[s]])
+                if held[s].any():  # inside (``contains``): the depth is the distance to the surface
+                    depth[s, held[s]] = trimesh.proximity.closest_point(mesh, pts[held[s]])[1]
             label[multi] = torch.from_numpy(depth.argmax(0)) + 1
         return label.reshape(grid.shape)
 

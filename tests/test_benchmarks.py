@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -28,6 +29,6 @@ def test_bench_gpu_runs_every_case_and_checks_the_results():
 
 def test_bench_gpu_without_cuda_says_so():
     if torch.cuda.is_available():
-        return
+        pytest.skip("a CUDA device is here: the script runs on it")
     run = _bench_gpu("--device", "cuda", "--quick")
     assert run.returncode == 2 and "no CUDA device" in run.stderr

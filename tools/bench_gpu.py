@@ -84,8 +84,9 @@ def hull_case(device: torch.device, n: int):
         return lambda: carve(*inputs[d], grid, config)
 
     def check(a, b):
-        differ = int((a.cpu() != b.cpu()).sum())
-        return differ == 0, f"{differ} voxels differ"
+        # the projections round apart at a voxel whose centre falls on a silhouette's pixel edge: a handful
+        differ, occupied = int((a.cpu() != b.cpu()).sum()), int(a.sum())
+        return differ <= max(1, occupied // 10_000), f"{differ} of {occupied} occupied voxels differ"
 
     return f"hull {n}^3 x {len(CAMERAS)} cameras", on, check
 
@@ -99,9 +100,9 @@ def scoring_case(device: torch.device, V: int, K: int, mode: str):
         return lambda: score_rigid_motions(p, r, tt, o, ORIGIN, VOXEL, mode=mode)
 
     def check(a, b):
-        # float32 sums over V points in another order: a few ulp of the score, 1/V apart at most for nearest
+        # float32 sums in another order, and for nearest a point or two on a cell face rounded apart (1/V each)
         worst = float((a.cpu().double() - b.cpu().double()).abs().max())
-        return worst <= 1e-4, f"largest score difference {worst:.1e}"
+        return worst <= max(1e-4, 3 / V), f"largest score difference {worst:.1e}"
 
     return f"scoring {mode} V={V} K={K}", on, check
 

@@ -37,6 +37,7 @@ The fused kernel lives in ``scoring_compiled``, the regions' input preparation a
 
 from __future__ import annotations
 
+import functools
 import math
 import weakref
 
@@ -159,23 +160,38 @@ class OccupancyTarget:
         self.voxel_size = voxel_size
         self.shape = tuple(int(s) for s in occupancy.shape)
         self.dtype = dtype
-        # one empty voxel on every side: clamping an index onto it stands for "outside"
-        self.padded = F.pad(occupancy.to(dtype), (1, 1, 1, 1, 1, 1))  # (X+2, Y+2, Z+2)
-        self.table = self.padded.reshape(-1)
-        # A bool target is gathered as bytes by ``nearest``: a quarter of the cache lines of
-        # float32 for the random reads that bound it.
-        self.lookup = self.table if occupancy.dtype != torch.bool else self.table.to(torch.uint8)
         X, Y, Z = self.shape
+        padded_shape = (X + 2, Y + 2, Z + 2)
+        numel = padded_shape[0] * padded_shape[1] * padded_shape[2]
+        # flat indices are formed in floating point; exact while below 2^mantissa
+        if numel >= 2 / torch.finfo(dtype).eps:
+            raise ShapeError(f"occupancy: grid of {numel} padded voxels is too large for {dtype}")
+        self._padded_shape = padded_shape
+        if occupancy.dtype == torch.bool:
+            # A bool target is gathered as bytes by ``nearest``: a quarter of the cache lines of
+            # float32 for the random reads that bound it; the float tables are built on first use.
+            self.lookup = F.pad(occupancy.to(torch.uint8), (1, 1, 1, 1, 1, 1)).reshape(-1)
+        else:
+            self.padded = F.pad(occupancy.to(dtype), (1, 1, 1, 1, 1, 1))
+            self.lookup = self.table
         self.strides = ((Y + 2) * (Z + 2), Z + 2, 1)
-        self.index_dtype = torch.int32 if self.table.numel() < 2**31 else torch.int64
+        self.index_dtype = torch.int32 if numel < 2**31 else torch.int64
         # built once here so that scoring never copies from the host
-        self.padded_size = torch.tensor(self.padded.shape, device=device, dtype=dtype)  # (3,)
+        self.padded_size = torch.tensor(padded_shape, device=device, dtype=dtype)  # (3,)
         self.stride_row = torch.tensor([self.strides], device=device, dtype=dtype)  # (1, 3)
         self.upper = self.padded_size - 1  # (3,) clamp bounds of the compiled kernel
         self.int_strides = torch.tensor(self.strides, device=device, dtype=torch.int32)
-        # flat indices are formed in floating point; exact while below 2^mantissa
-        if self.table.numel() >= 2 / torch.finfo(dtype).eps:
-            raise ShapeError(f"occupancy: grid of {self.table.numel()} padded voxels is too large for {dtype}")
+
+    @functools.cached_property
+    def padded(self) -> torch.Tensor:
+        """(X+2, Y+2, Z+2) in ``dtype``: one empty voxel on every side, so that clamping an index
+        onto it stands for "outside". Built from the byte table on first use for a bool target."""
+        return self.lookup.view(self._padded_shape).to(self.dtype)
+
+    @property
+    def table(self) -> torch.Tensor:
+        """``padded`` flattened."""
+        return self.padded.view(-1)
 
     @classmethod
     def cached(cls, occupancy: torch.Tensor, origin, voxel_size: float, dtype=torch.float32) -> OccupancyTarget:
@@ -197,7 +213,7 @@ class OccupancyTarget:
 
     @property
     def device(self) -> torch.device:
-        return self.table.device
+        return self.lookup.device
 
     def sample(self, points: torch.Tensor, mode: str = "trilinear") -> torch.Tensor:
         """Occupancy (N,) at world points (N, 3), by the conventions of ``mode``."""
@@ -297,25 +313,43 @@ class ScoredRegion:
     def _nearest_eager(self, A: torch.Tensor, chunk_bytes: int, block_evaluations: int) -> torch.Tensor:
         tg = self.target
         V = self.count
-        X, Y, Z = tg.shape
+        K = A.shape[0]
         elem = torch.finfo(tg.dtype).bits // 8
         per_candidate = V * (4 * elem + 8)  # (3, V) coordinates, (V,) index, gathered (V,)
-        c = max(1, min(block_evaluations // max(V, 1), chunk_bytes // per_candidate))
-        strides = tg.stride_row  # (1, 3)
-        out = []
-        for a in A.split(c):
-            q = torch.matmul(a, self.homogeneous)  # (c, 3, V) padded index + 1/2
-            _clamp_to_padded(q, tg.shape)
-            flat = torch.matmul(strides, q.floor_()).view(-1).to(tg.index_dtype)  # (c V,)
-            sampled = tg.lookup.index_select(0, flat).view(-1, V)
-            out.append(self._reduce(sampled.to(tg.dtype)))
-        return torch.cat(out)
+        c = min(K, max(1, min(block_evaluations // max(V, 1), chunk_bytes // per_candidate)))
+        # One set of block buffers for every block, written with ``out=``: a fresh allocation
+        # per block is a fresh mapping of pages on the CPU whenever the allocator has given
+        # them back, which showed as 30-50 % of the time after other work.
+        kw = {"dtype": tg.dtype, "device": tg.device}
+        q = torch.empty(c, 3, V, **kw)
+        flat = torch.empty(c, 1, V, **kw)
+        index = torch.empty(c * V, dtype=tg.index_dtype, device=tg.device)
+        gathered = torch.empty(c * V, dtype=tg.lookup.dtype, device=tg.device)
+        sampled = torch.empty(c, V, **kw)
+        out = torch.empty(K, **kw)
+        for k0 in range(0, K, c):
+            n = min(c, K - k0)
+            qn = torch.matmul(A[k0:k0 + n], self.homogeneous, out=q[:n])  # (n, 3, V) padded index + 1/2
+            _clamp_to_padded(qn, tg.shape).floor_()
+            torch.matmul(tg.stride_row, qn, out=flat[:n])  # (n, 1, V)
+            idx = index[:n * V].copy_(flat[:n].view(-1))
+            got = torch.index_select(tg.lookup, 0, idx, out=gathered[:n * V])
+            self._reduce(sampled[:n].copy_(got.view(n, V)), out=out[k0:k0 + n])
+        return out
 
-    def _reduce(self, sampled: torch.Tensor) -> torch.Tensor:
-        """Sampled occupancies (c, V) to scores (c,): the overlap, or the agreement with ``values``."""
+    def _reduce(self, sampled: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """Sampled occupancies (c, V) to scores (c,): the overlap, or the agreement with ``values``.
+
+        With ``out`` (c,) (the nearest path, off the autograd graph) the scores are written
+        there and ``sampled`` is overwritten.
+        """
+        if out is None:
+            if self.values is None:
+                return sampled @ self.unit_weights
+            return 1 - (sampled - self.values).square() @ self.unit_weights
         if self.values is None:
-            return sampled @ self.unit_weights
-        return 1 - (sampled - self.values).square() @ self.unit_weights
+            return torch.mv(sampled, self.unit_weights, out=out)
+        return torch.mv(sampled.sub_(self.values).square_(), self.unit_weights, out=out).neg_().add_(1)
 
     def _trilinear(self, R: torch.Tensor, t: torch.Tensor, chunk_bytes: int) -> torch.Tensor:
         tg = self.target

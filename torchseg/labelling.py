@@ -124,7 +124,8 @@ def connected_components(
     is_root = parent == torch.arange(parent.numel(), device=parent.device)
     n = int(is_root.sum())
     if axis == 2:
-        run_label = torch.cumsum(is_root, 0, dtype=label_dtype)[parent]  # (M,) roots are first runs, in C order
+        # (M,) roots are first runs, in C order
+        run_label = torch.cumsum(is_root, 0, dtype=label_dtype).index_select(0, parent)
         return _paint(row, start, stop, run_label, volume.shape).view(mask.shape), n
     # A run's first voxel is also its first in the original C order (the run axis is one of its axes).
     if axis == 1:
@@ -134,10 +135,10 @@ def connected_components(
         first = start * (Y * Z) + row
     component_first = torch.full_like(first, numel).scatter_reduce_(0, parent, first, reduce="amin")
     roots = is_root.nonzero().squeeze(1)  # (n,)
-    order = torch.argsort(component_first[roots])
+    order = torch.argsort(component_first.index_select(0, roots))
     root_label = torch.zeros(row.numel(), dtype=label_dtype, device=mask.device)
     root_label[roots[order]] = torch.arange(1, n + 1, dtype=label_dtype, device=mask.device)
-    labels = _paint(row, start, stop, root_label[parent], (A, B, L))
+    labels = _paint(row, start, stop, root_label.index_select(0, parent), (A, B, L))
     if axis == 1:
         labels = _contiguous(labels.transpose(1, 2))
     else:
@@ -237,11 +238,11 @@ def _paint(
     """The (X, Y, Z) volume holding ``value`` (M,) on each run and 0 elsewhere."""
     X, Y, Z = shape
     occupied = torch.zeros(X * Y, dtype=torch.bool, device=row.device)
-    occupied[row] = True
+    occupied.index_fill_(0, row, True)
     used = occupied.nonzero().squeeze(1)  # (R',)
     # A hull fills few rows: paint only those, unless most are filled anyway.
     compact = used.numel() * 2 < X * Y
-    slot = (torch.cumsum(occupied, 0) - 1)[row] if compact else row  # (M,) row in the painted block
+    slot = (torch.cumsum(occupied, 0) - 1).index_select(0, row) if compact else row  # (M,) row in the painted block
     painted = used.numel() if compact else X * Y
     # +value at each run's first voxel, -value just past its last, then one prefix sum over the
     # block (a run that ends a row cancels at the start of the next one).
@@ -253,7 +254,7 @@ def _paint(
     if not compact:
         return block.view(X, Y, Z)
     volume = _zeros((X * Y, Z), value.dtype, row.device)
-    volume[used] = block
+    volume.index_copy_(0, used, block)
     return volume.view(X, Y, Z)
 
 
@@ -280,13 +281,37 @@ def _run_axis(volume: torch.Tensor) -> int:
 
 
 def _runs(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Runs of a (R, Z) bool array: row (M,), start (M,) and stop (M,), sorted in C order."""
+    """Runs of a (R, Z) bool array: row (M,), start (M,) and stop (M,), sorted in C order.
+
+    A hull leaves most rows empty: the rows holding a set voxel are found first (a max over
+    8-byte words where the rows are whole words) and only those are scanned, unless most are.
+    """
+    R, Z = rows.shape
+    if R == 0 or Z == 0:
+        empty = torch.zeros(0, dtype=torch.long, device=rows.device)
+        return empty, empty, empty
+    v = rows.view(torch.uint8)
+    if Z % 8 == 0 and v.stride(1) == 1 and v.storage_offset() % 8 == 0:
+        occupied = v.view(torch.int64).amax(1) != 0
+    else:
+        occupied = v.amax(1) != 0
+    used = occupied.nonzero().squeeze(1)  # (R',)
+    if used.numel() * 2 >= R:
+        return _scan_runs(rows)
+    row, start, stop = _scan_runs(rows.index_select(0, used))
+    return used.index_select(0, row), start, stop
+
+
+def _scan_runs(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``_runs`` of every row."""
     R, Z = rows.shape
     v = rows.view(torch.int8)
     # Row-wise differences with a zero on both sides: +1 where a run starts, -1 one past its end,
     # alternating in C order. The buffer is padded to whole 8-byte words, for the scan below.
     width = R * (Z + 1)
-    buffer = _zeros((-(-width // 8) * 8,), torch.int8, rows.device)
+    # every byte of ``edges`` is written below: only the padding needs zeros
+    buffer = torch.empty(-(-width // 8) * 8, dtype=torch.int8, device=rows.device)
+    buffer[width:] = 0
     edges = buffer[:width].view(R, Z + 1)
     edges[:, 0] = v[:, 0]
     torch.sub(v[:, 1:], v[:, :-1], out=edges[:, 1:Z])
@@ -294,8 +319,8 @@ def _runs(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]
     # Hulls are mostly long runs: find the few nonzero words first, then the bytes inside them.
     words = (buffer.view(torch.int64) != 0).nonzero().squeeze(1)
     if words.numel() * _DENSE_WORDS < buffer.numel() // 8:
-        inside = buffer.view(-1, 8)[words].nonzero()  # (2M, 2) word, byte
-        where = (words[inside[:, 0]] * 8 + inside[:, 1]).view(-1, 2)  # (M, 2)
+        inside = buffer.view(-1, 8).index_select(0, words).nonzero()  # (2M, 2) word, byte
+        where = (words.index_select(0, inside[:, 0]) * 8 + inside[:, 1]).view(-1, 2)  # (M, 2)
     else:
         where = buffer[:width].nonzero().view(-1, 2)
     row = torch.div(where[:, 0], Z + 1, rounding_mode="floor")
@@ -314,8 +339,8 @@ def _edge_batches(
 ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
     """Edges (a, b) between touching runs, a < b in C order, in batches of about ``max_edges``.
 
-    Runs are also taken ``max_edges`` at a time, so that no temporary outgrows the batch budget;
-    the offsets of a small volume are searched together, since there the cost is per operation.
+    Runs are taken ``max_edges`` / offsets at a time, every offset together (the cost of a small
+    volume is per operation), so that no temporary outgrows the batch budget.
     """
     X, Y, Z = shape
     R, M = X * Y, row.numel()
@@ -328,42 +353,40 @@ def _edge_batches(
     key_end = torch.cat([low, row * stride + stop, high])  # last voxel (stop - 1), + 1
     row_count = torch.bincount(row, minlength=R)  # (R,)
     row_first = torch.cumsum(row_count, 0) - row_count
-    rank = torch.arange(M, device=device) - row_first[row]  # (M,) place of each run in its row
+    rank = torch.arange(M, device=device) - row_first.index_select(0, row)  # (M,) place of each run in its row
     run_x = torch.div(row, Y, rounding_mode="floor")
     run_y = row - run_x * Y
-    # Groups of (runs that may touch something in the row dx, dy on, dx * Y + dy, widen).
-    groups: list[list[tuple[torch.Tensor, int, int]]] = [[]]
-    grouped = 0
-    for dx, dy, widen in offsets:
-        live = (run_x + dx < X) & (run_y + dy >= 0) & (run_y + dy < Y)
-        live &= row_count[torch.where(live, row + (dx * Y + dy), 0)] > 0
-        sources = live.nonzero().squeeze(1)
-        for chunk in range(0, sources.numel(), max_edges):
-            source = sources[chunk:chunk + max_edges]
-            if grouped + source.numel() > max_edges:
-                groups.append([])
-                grouped = 0
-            groups[-1].append((source, dx * Y + dy, widen))
-            grouped += source.numel()
+    # Every offset at once for a block of runs: (offsets, runs) tables of the row reached and
+    # whether it holds runs; the live pairs, offset-major, are the block's sources.
+    shifts = torch.tensor([dx * Y + dy for dx, dy, _ in offsets], device=device)
+    widens = torch.tensor([widen for *_, widen in offsets], device=device)
+    dxs = torch.tensor([dx for dx, _, _ in offsets], device=device)[:, None]
+    dys = torch.tensor([dy for _, dy, _ in offsets], device=device)[:, None]
+    per_block = max(1, max_edges // len(offsets))
     pending: list[tuple[torch.Tensor, torch.Tensor]] = []
     pending_edges = 0
-    for group in groups:
-        if not group:
+    for r0 in range(0, M, per_block):
+        m = min(per_block, M - r0)
+        ty = run_y[r0:r0 + m] + dys  # (O, m)
+        live = (run_x[r0:r0 + m] + dxs < X) & (ty >= 0) & (ty < Y)
+        reached = row[r0:r0 + m] + shifts[:, None]  # (O, m)
+        live &= row_count.index_select(0, torch.where(live, reached, 0).view(-1)).view_as(live) > 0
+        picked = live.view(-1).nonzero().squeeze(1)  # (M',)
+        if not picked.numel():
             continue
-        source = torch.cat([g[0] for g in group])  # (M',)
-        sizes = torch.tensor([g[0].numel() for g in group], device=device)
-        shift = torch.repeat_interleave(torch.tensor([g[1] for g in group], device=device), sizes)
-        widen = torch.repeat_interleave(torch.tensor([g[2] for g in group], device=device), sizes)
-        target = row[source] + shift
-        begin = row_first[target]
-        end = begin + row_count[target]
+        which = torch.div(picked, m, rounding_mode="floor")  # the offset of each pair
+        source = picked - which * m + r0
+        shift, widen = shifts.index_select(0, which), widens.index_select(0, which)
+        target = reached.view(-1).index_select(0, picked)
+        begin = row_first.index_select(0, target)
+        end = begin + row_count.index_select(0, target)
         move = shift * stride
         # The touching runs of the target row are the slice [first, last) of the sorted runs.
         # Neighbouring rows mostly repeat each other's runs, so guess the run of equal rank.
-        guess = torch.minimum(begin + rank[source], end)
-        first = _search(key_end, key_start[source + 1] + move - widen, guess, right=False)
+        guess = torch.minimum(begin + rank.index_select(0, source), end)
+        first = _search(key_end, key_start.index_select(0, source + 1) + move - widen, guess, right=False)
         guess = torch.minimum(first + 1, end)
-        last = _search(key_start, key_end[source + 1] + move + widen, guess, right=True)
+        last = _search(key_start, key_end.index_select(0, source + 1) + move + widen, guess, right=True)
         for a, b in _expand(source, first, (last - first).clamp_min(0), max_edges):
             pending.append((a, b))
             pending_edges += a.numel()
@@ -389,8 +412,8 @@ def _expand(
         num = int(local_ends[-1]) if r1 > r0 else 0
         if num:
             pick = torch.repeat_interleave(torch.arange(r0, r1, device=source.device), local, output_size=num)
-            within = torch.arange(num, device=source.device) - (local_ends - local)[pick - r0]
-            yield source[pick], first[pick] + within
+            within = torch.arange(num, device=source.device) - (local_ends - local).index_select(0, pick - r0)
+            yield source.index_select(0, pick), first.index_select(0, pick) + within
 
 
 def _search(padded: torch.Tensor, query: torch.Tensor, guess: torch.Tensor, right: bool) -> torch.Tensor:
@@ -399,12 +422,12 @@ def _search(padded: torch.Tensor, query: torch.Tensor, guess: torch.Tensor, righ
     ``padded`` is the sorted keys between a -inf and a +inf sentinel; a guess g is the answer
     iff padded[g] < query <= padded[g + 1] (<= and < for ``right``); only wrong guesses are searched.
     """
-    below, above = padded[guess], padded[guess + 1]
+    below, above = padded.index_select(0, guess), padded.index_select(0, guess + 1)
     ok = (below <= query) & (query < above) if right else (below < query) & (query <= above)
     wrong = (~ok).nonzero().squeeze(1)
     if wrong.numel():
         guess = guess.clone()
-        guess[wrong] = torch.searchsorted(padded[1:-1], query[wrong], right=right)
+        guess[wrong] = torch.searchsorted(padded[1:-1], query.index_select(0, wrong), right=right)
     return guess
 
 
@@ -417,14 +440,14 @@ def _hook_and_compress(parent: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -
     trees with outside edges halves every two rounds: O(log M) rounds, none per path length.
     """
     while True:
-        ra, rb = parent[a], parent[b]
-        open_ = ra != rb
-        if not bool(open_.any()):
+        ra, rb = parent.index_select(0, a), parent.index_select(0, b)
+        open_ = (ra != rb).nonzero().squeeze(1)
+        if not open_.numel():
             return parent
-        a, b, ra, rb = a[open_], b[open_], ra[open_], rb[open_]
+        a, b, ra, rb = (x.index_select(0, open_) for x in (a, b, ra, rb))
         parent = parent.scatter_reduce(0, torch.maximum(ra, rb), torch.minimum(ra, rb), reduce="amin")
         while True:
-            jumped = parent[parent]
+            jumped = parent.index_select(0, parent)
             if torch.equal(jumped, parent):
                 break
             parent = jumped

@@ -714,17 +714,31 @@ def test_screen_views_leaves_out_a_view_alone_in_rejecting_and_keeps_noisy_masks
 
 
 def test_dilate_is_the_cube_or_the_ball_around_each_voxel():
-    """``grid.dilate`` (three separable passes from radius 2) against the definition: a voxel is set when a
-    voxel of the mask lies within L-inf (or, with ``ball``, Euclidean) distance ``radius``; beyond is empty."""
+    """``grid.dilate`` (ORs of shifted slices) against the definition: a voxel is set when a voxel of the
+    mask lies within L-inf (or, with ``ball``, Euclidean) distance ``radius``; beyond is empty. Also on a
+    volume one voxel thick along an axis and with a radius past the volume's size."""
     from torchseg.grid import dilate
 
     g = torch.Generator().manual_seed(2)
-    mask = torch.rand(2, 9, 8, 7, generator=g) > 0.97
-    grid = torch.stack(torch.meshgrid(*(torch.arange(n) for n in mask.shape[1:]), indexing="ij"), -1).view(-1, 3)
-    for radius, ball in ((1, False), (2, False), (3, False), (2.5, True)):
-        grown = dilate(mask, radius, ball=ball)
-        for b in range(mask.shape[0]):
-            on = mask[b].nonzero().float()
-            d = torch.cdist(grid.float(), on, p=2 if ball else float("inf"))
-            expect = (d <= radius + 1e-6).any(1).view(mask.shape[1:])
-            assert torch.equal(grown[b], expect), (radius, ball)
+    for shape in ((2, 9, 8, 7), (1, 1, 6, 5), (3, 4, 1, 3)):
+        mask = torch.rand(*shape, generator=g) > 0.9
+        grid = torch.stack(torch.meshgrid(*(torch.arange(n) for n in shape[1:]), indexing="ij"), -1).view(-1, 3)
+        for radius, ball in ((1, False), (2, False), (3, False), (9, False), (1, True), (1.5, True), (2.5, True)):
+            grown = dilate(mask, radius, ball=ball)
+            for b in range(mask.shape[0]):
+                on = mask[b].nonzero().float()
+                d = torch.cdist(grid.float(), on, p=2 if ball else float("inf"))
+                expect = (d <= radius + 1e-6).any(1).view(mask.shape[1:])
+                assert torch.equal(grown[b], expect), (shape, radius, ball)
+
+
+def test_max_filter_is_the_largest_value_in_the_cube_around_each_voxel():
+    """``grid.max_filter`` against max pooling with -inf beyond the volume (exact: only comparisons)."""
+    from torchseg.grid import max_filter
+
+    g = torch.Generator().manual_seed(3)
+    for shape in ((2, 1, 9, 8, 7), (1, 1, 1, 5, 4)):
+        volume = torch.randn(*shape, generator=g)
+        for r in (1, 2, 3):
+            expect = torch.nn.functional.max_pool3d(volume, 2 * r + 1, 1, r)
+            assert torch.equal(max_filter(volume, r), expect), (shape, r)

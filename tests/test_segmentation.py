@@ -567,3 +567,21 @@ def test_masks_fold_frames_in_as_the_definition_over_every_frame():
     _forget(state, removed)
     assert not any(k[0] == removed.id for k in [*state.consistency, *state.reduced])
     check()
+
+
+def test_tolerance_table_says_whether_an_occupied_centre_lies_within_the_tolerance():
+    """``tolerance_table`` against its definition: for a point q off the voxel lattice (in voxel units),
+    ``table[floor(q) + 1]`` is set iff some occupied voxel centre j has |j - q| < t on every axis
+    (the table covers q in [-1, n) per axis)."""
+    g = torch.Generator().manual_seed(4)
+    for shape in ((9, 8, 7), (1, 5, 1)):
+        hull = torch.rand(*shape, generator=g) > 0.93
+        centres = hull.nonzero().float()  # (n, 3)
+        q = torch.rand(400, 3, generator=g) * (torch.tensor(shape) + 1) - 1  # [-1, n): the table's cells
+        q = q.floor() + 0.05 + 0.9 * (q - q.floor())  # off every cell face
+        for t in (1, 2, 3):
+            table = segmentation.tolerance_table(hull, t)
+            assert table.shape == tuple(n + 1 for n in shape)
+            got = table[tuple((q.floor().long() + 1).T)]
+            expect = ((centres[None] - q[:, None]).abs() < t).all(-1).any(1)  # (400,)
+            assert torch.equal(got, expect), (shape, t)

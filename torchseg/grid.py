@@ -41,31 +41,64 @@ def dilate(mask: torch.Tensor, radius: float, ball: bool = False) -> torch.Tenso
     with ``ball`` Euclidean (the voxels of the cube within ``radius`` of its centre). Beyond
     the volume is empty; ``radius`` below 1 leaves ``mask`` as it is. An erosion is
     ``~dilate(~mask, r)`` (beyond the volume then counts as inside).
+
+    Computed as ORs of shifted slices on the bool volume: the cube separably, one axis after
+    the other; the ball as, for each column offset (dx, dy) inside it, the z-dilation by the
+    ball's half-height there, shifted by (dx, dy). On the CPU that is 50-100x faster than a
+    3-D pooling or convolution of the float volume.
     """
     r = int(math.floor(radius + 1e-9))
     if r < 1:
         return mask
-    volume = mask.reshape(-1, 1, *mask.shape[-3:]).to(torch.float32)
-    if ball:
-        ax = torch.arange(-r, r + 1, device=mask.device, dtype=torch.float32)
-        d2 = ax[:, None, None] ** 2 + ax[None, :, None] ** 2 + ax[None, None, :] ** 2
-        kernel = (d2 <= radius * radius + 1e-6).to(torch.float32)
-        grown = torch.nn.functional.conv3d(volume, kernel[None, None], padding=r) > 0.5
-    else:
-        grown = max_filter(volume, r) > 0
-    return grown.reshape(mask.shape)
+    if not ball:
+        return _separable(mask, r, torch.Tensor.logical_or_)
+    by_height: dict[int, torch.Tensor] = {}
+    grown = torch.zeros_like(mask)
+    for dx in range(-r, r + 1):
+        for dy in range(-r, r + 1):
+            rest = radius * radius + 1e-6 - dx * dx - dy * dy
+            if rest < 0:
+                continue
+            h = int(math.floor(math.sqrt(rest)))
+            if h not in by_height:
+                by_height[h] = _grown_along(mask, -1, h, torch.Tensor.logical_or_)
+            _combine_shifted(grown, by_height[h], (dx, dy, 0), torch.Tensor.logical_or_)
+    return grown
 
 
 def max_filter(volume: torch.Tensor, radius: int) -> torch.Tensor:
     """(N, 1, X, Y, Z) float: the largest value of ``volume`` (N, 1, X, Y, Z) float within L-infinity distance
-    ``radius`` (an int >= 1) of each voxel; beyond the volume counts as -inf."""
-    r = int(radius)
-    if r < 2:  # one pass of the 3^3 cube reads fewer voxels than three passes
-        return torch.nn.functional.max_pool3d(volume, 2 * r + 1, 1, r)
-    k = 2 * r + 1  # the cube is separable: three 1-D passes of (2r + 1) instead of (2r + 1)^3 reads
-    for kernel, pad in (((k, 1, 1), (r, 0, 0)), ((1, k, 1), (0, r, 0)), ((1, 1, k), (0, 0, r))):
-        volume = torch.nn.functional.max_pool3d(volume, kernel, 1, pad)
+    ``radius`` (an int >= 1) of each voxel; beyond the volume counts as -inf. Separable, by shifted slices."""
+    return _separable(volume, int(radius), lambda a, b: torch.maximum(a, b, out=a))
+
+
+def _separable(volume: torch.Tensor, r: int, combine) -> torch.Tensor:
+    """``combine`` (in place, a <- a op b) over the (2r + 1)^3 cube: one pass along each of the last three axes."""
+    for axis in (-3, -2, -1):
+        volume = _grown_along(volume, axis, r, combine)
     return volume
+
+
+def _grown_along(volume: torch.Tensor, axis: int, r: int, combine) -> torch.Tensor:
+    """A new tensor: ``combine`` of ``volume`` over the offsets -r..r along ``axis`` (beyond it: nothing)."""
+    out = volume.clone()
+    n = volume.shape[axis]
+    for d in range(1, min(r, n - 1) + 1):
+        combine(out.narrow(axis, d, n - d), volume.narrow(axis, 0, n - d))
+        combine(out.narrow(axis, 0, n - d), volume.narrow(axis, d, n - d))
+    return out
+
+
+def _combine_shifted(out: torch.Tensor, src: torch.Tensor, shift: tuple[int, int, int], combine) -> None:
+    """``out[p] = combine(out[p], src[p - shift])`` over the last three axes, where p - shift is inside."""
+    dst_view, src_view = out, src
+    for axis, d in zip((-3, -2, -1), shift, strict=True):
+        n = out.shape[axis]
+        if abs(d) >= n:
+            return
+        dst_view = dst_view.narrow(axis, max(d, 0), n - abs(d))
+        src_view = src_view.narrow(axis, max(-d, 0), n - abs(d))
+    combine(dst_view, src_view)
 
 
 @dataclass(frozen=True)

@@ -166,18 +166,18 @@ class CoverageFit:
         if fixed is not None:  # the fixed pairs' coverage, taken off the targets once
             self.segment, self.voxel = segment[fixed], voxel[fixed]
             for t in range(T):
-                for c in torch.arange(self.segment.shape[0], device=segment.device).split(step):
+                for c in _slices(self.segment.shape[0], step):
                     lin, w = self._corners(t, c)
                     targets[t].index_add_(0, lin.reshape(-1), -w.reshape(-1))
             segment, voxel = segment[self.free], voxel[self.free]
         self.segment, self.voxel = segment, voxel
-        self.chunks = torch.arange(segment.shape[0], device=segment.device).split(step)
+        self.chunks = _slices(segment.shape[0], step)  # pairs are batched in contiguous chunks
         # each frame over only the cells its pairs reach; the corners kept for as many frames as fit the budget
         per_frame = max(1, segment.shape[0] * 8 * (8 + points.element_size()))
         kept = min(T, chunk_bytes // per_frame)
         self._frame = [self._compact(t, targets[t], keep=t < kept) for t in range(T)]
 
-    def _corners(self, t: int, chunk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _corners(self, t: int, chunk: slice) -> tuple[torch.Tensor, torch.Tensor]:
         R = self.motions.R[:, t].to(self.points.dtype)
         off = self.motions.t[:, t].to(self.points.dtype)
         lin, w = _splat_corners(self.points, R, off, self.grid, self.segment[chunk], self.voxel[chunk], self.cells)
@@ -213,8 +213,13 @@ class CoverageFit:
                 cover.index_add_(0, lin.reshape(-1), (w * q[c, None]).reshape(-1))
             residual = torch.where(beyond, 1.0, cover - target)
             for (lin, w), c in zip(local, self.chunks):
-                grad[c] += (residual[lin] * w).sum(1)
+                grad[c] += (residual.index_select(0, lin.reshape(-1)).view_as(w) * w).sum(1)
         return grad / self.frames
+
+
+def _slices(n: int, step: int) -> list[slice]:
+    """[0, n) in slices of ``step``; one empty slice for n = 0."""
+    return [slice(s, min(s + step, n)) for s in range(0, n, step)] or [slice(0, 0)]
 
 
 def _splat_corners(points, R, t, grid: VoxelGrid, segment, voxel, beyond: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -248,7 +253,8 @@ def _face_neighbours(state) -> torch.Tensor:
 def _laplacian(q: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
     """(S, V): sum over each voxel's hull neighbours u of q_v - q_u (the gradient of the smoothness term)."""
     has = neighbours >= 0
-    around = torch.where(has, q[:, neighbours.clamp_min(0)], 0.0).sum(-1)  # (S, V)
+    near = q.index_select(1, neighbours.clamp_min(0).view(-1)).view(*q.shape, -1)  # (S, V, 6)
+    around = torch.where(has, near, 0.0).sum(-1)  # (S, V)
     return has.sum(1) * q - around
 
 

@@ -282,3 +282,17 @@ def test_humanoid_body_and_parts(humanoid, device):
     head_voxels = (truth == head + 1).to(device)
     assert bool(touched[head_voxels].all())
     assert not bool(touched[(truth == names.index("left_shin") + 1).to(device)].any())
+
+
+@pytest.mark.parametrize("connectivity", [6, 26])
+def test_views_of_a_larger_volume_label_as_copies_do(connectivity):
+    """Slices, strided and transposed views (rows whole 8-byte words or not, at any offset): the rows holding a
+    voxel are found over 8-byte words only where the layout allows it; every layout labels as scipy does."""
+    g = torch.Generator().manual_seed(7)
+    big = torch.rand(9, 10, 40, generator=g) < 0.35
+    big[:, :4] = False  # empty rows, so that only some rows are scanned
+    views = (big[:, :, 8:24], big[:, :, 3:19], big[1:, 2:, :16], big[:, ::2, :8], big.transpose(0, 1)[:, :, :16],
+             big[:, :, ::2], big[2:5], big[:, :, :36][:, :, 4:20])
+    odd = torch.rand(9, 10, 36, generator=g) < 0.35  # rows 36 bytes apart: whole words, but not word-aligned
+    for view in (*views, odd[:, :, :16], odd[:, :, 8:24]):
+        assert_matches_scipy(view, connectivity)

@@ -291,7 +291,7 @@ def _runs(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]
         empty = torch.zeros(0, dtype=torch.long, device=rows.device)
         return empty, empty, empty
     v = rows.view(torch.uint8)
-    if Z % 8 == 0 and v.stride(1) == 1 and v.storage_offset() % 8 == 0:
+    if Z % 8 == 0 and v.stride(1) == 1 and v.stride(0) % 8 == 0 and v.storage_offset() % 8 == 0:
         occupied = v.view(torch.int64).amax(1) != 0
     else:
         occupied = v.amax(1) != 0

@@ -50,6 +50,32 @@ def test_fractions_are_kept_exactly_as_one_byte():
     assert torch.equal(FrameStore({0: other})[0], other)  # no levels: floats as given
 
 
+def test_shared_reads_give_one_tensor_until_the_frame_or_the_tensor_changes():
+    """``shared`` decodes a frame once for repeated readers, and afresh once the frame is stored again, the
+    tensor it gave was changed in place, or more than ``_SHARED`` other frames were read since."""
+    from torchseg.framestore import _SHARED
+
+    g = torch.Generator().manual_seed(5)
+    volumes = {k: torch.rand(6, 5, 4, generator=g) > 0.5 for k in range(_SHARED + 2)}
+    store = FrameStore(volumes)
+    first = store.shared(0)
+    assert torch.equal(first, volumes[0]) and store.shared(0) is first
+    assert store[0] is not first and torch.equal(store[0], first)  # plain reads still decode a new tensor
+    first[0, 0, 0] = ~first[0, 0, 0]  # a reader that did change it: the next shared read decodes afresh
+    again = store.shared(0)
+    assert again is not first and torch.equal(again, volumes[0])
+    store[0] = ~volumes[0]  # stored again
+    assert torch.equal(store.shared(0), ~volumes[0])
+    kept = store.shared(1)
+    for k in range(2, _SHARED + 2):  # _SHARED other frames read since: frame 1 is no longer kept
+        assert torch.equal(store.shared(k), volumes[k])
+    assert store.shared(1) is not kept
+    del store[2]
+    with pytest.raises(KeyError):
+        store.shared(2)
+    assert 1 in store and 2 not in store and "x" not in store and None not in store
+
+
 def test_crop_keeps_content_and_refuses_to_cut_it():
     store = FrameStore({0: blobs(0), 1: torch.zeros(13, 9, 11, dtype=torch.bool)})
     crop = store.crop((2, 1, 3), (10, 8, 11))

@@ -25,6 +25,8 @@ from .hull import HullConfig
 from .scene import Scene
 
 _BITS = (1, 2, 4, 8, 16, 32, 64, 128)
+#: Decoded frames a store keeps for ``FrameStore.shared``.
+_SHARED = 4
 
 
 class _Entry(NamedTuple):
@@ -51,6 +53,7 @@ class FrameStore(MutableMapping):
             raise ShapeError(f"levels: expected an integer in 1..255 or None, got {levels!r}")
         self.levels = levels
         self._frames: dict[int, _Entry] = {}
+        self._shared: dict[int, tuple[_Entry, torch.Tensor, int]] = {}  # frame -> (entry, decoded, its version)
         for k, volume in (entries or {}).items():
             self[k] = volume
 
@@ -67,8 +70,36 @@ class FrameStore(MutableMapping):
             raise KeyError(frame) from None
         return _decode(entry)
 
+    def shared(self, frame: int) -> torch.Tensor:
+        """``store[frame]`` for a reader that does not modify it: the same tensor while the frame is unchanged.
+
+        The last ``_SHARED`` frames read so are kept decoded; a frame stored again, or a kept tensor
+        changed in place (its version counter moved), is decoded afresh. Repeated searches of one frame
+        then neither decode it again nor rebuild the scoring tables keyed by the tensor.
+        """
+        frame = int(frame)
+        entry = self._frames.get(frame)
+        if entry is None:
+            raise KeyError(frame)
+        hit = self._shared.pop(frame, None)
+        if hit is None or hit[0] is not entry or hit[1]._version != hit[2]:
+            volume = _decode(entry)
+            hit = (entry, volume, volume._version)
+        self._shared[frame] = hit  # most recent last
+        while len(self._shared) > _SHARED:
+            self._shared.pop(next(iter(self._shared)))
+        return hit[1]
+
     def __delitem__(self, frame: int) -> None:
         del self._frames[int(frame)]
+        self._shared.pop(int(frame), None)
+
+    def __contains__(self, frame) -> bool:
+        """Whether ``store[frame]`` holds a volume, without decoding it (``Mapping``'s test would)."""
+        try:
+            return int(frame) in self._frames
+        except (TypeError, ValueError):
+            return False
 
     def __iter__(self) -> Iterator[int]:
         return iter(self._frames)

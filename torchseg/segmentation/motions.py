@@ -42,15 +42,16 @@ def refine_history(state: SegmentationState, config: SegmentationConfig,
     if config.refine_motions == "never" or len(state.folded) < 2:
         return state
     changed = False
-    for seg in state.segments:  # a loop over segments and frames (~10 x ~10); voxels stay batched
-        own = _own_region_to_score(state, seg, config)
-        if own is None:
-            continue
-        for frame in state.folded[1:]:
+    # the own regions are fixed until the masks are updated at the end, and each refinement reads only its own
+    # segment's motion: frames outermost, so that each frame's hull is read and prepared once for every segment
+    owns = [(seg, own) for seg in state.segments if (own := _own_region_to_score(state, seg, config)) is not None]
+    for frame in state.folded[1:]:  # a loop over frames and segments (~10 x ~10); voxels stay batched
+        for seg, own in owns:
             motion, score = _refined(state, seg, frame, seg.motions[frame], own, config, motion_config)
             if motion is not None:
                 _set_motion(state, seg, frame, motion, score)
                 changed = True
+    for seg, own in owns:
         if views is not None and motion_config.subvoxel_factor > 1 and seg.points:
             changed |= _refine_subvoxel(state, seg, own, views, config, motion_config)
     if changed:

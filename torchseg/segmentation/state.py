@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ..framestore import FrameStore
 from ..grid import VoxelGrid
 from ..motion import RigidMotion
 from ..triangulation import Tracks
@@ -193,8 +194,14 @@ def _present(state, seg: Segment, frame: int) -> int:
 def _search_target(state: SegmentationState, frame: int) -> torch.Tensor:
     """(X, Y, Z) what the motion searches score ``frame`` against: its inside fractions where given, else its
     bool hull (the reference frame's: ``ref_hull``)."""
-    hull = state.ref_hull if frame == state.reference_frame else state.hulls[frame]
-    return state.occupancy.get(frame, hull)
+    if frame in state.occupancy:
+        return _read(state.occupancy, frame)
+    return state.ref_hull if frame == state.reference_frame else _read(state.hulls, frame)
+
+
+def _read(store, frame: int) -> torch.Tensor:
+    """``store[frame]``; from a FrameStore, the decoded tensor it shares with repeated readers (none modifies it)."""
+    return store.shared(frame) if isinstance(store, FrameStore) else store[frame]
 
 
 def _scatter(volume: torch.Tensor, index: torch.Tensor, values: torch.Tensor) -> None:

@@ -51,7 +51,7 @@ def dilate(mask: torch.Tensor, radius: float, ball: bool = False) -> torch.Tenso
     if r < 1:
         return mask
     if not ball:
-        return _separable(mask, r, torch.Tensor.logical_or_)
+        return window_or(mask, r, r)
     by_height: dict[int, torch.Tensor] = {}
     grown = torch.zeros_like(mask)
     for dx in range(-r, r + 1):
@@ -61,7 +61,7 @@ def dilate(mask: torch.Tensor, radius: float, ball: bool = False) -> torch.Tenso
                 continue
             h = int(math.floor(math.sqrt(rest)))
             if h not in by_height:
-                by_height[h] = _grown_along(mask, -1, h, torch.Tensor.logical_or_)
+                by_height[h] = _grown_along(mask, -1, h, h, torch.Tensor.logical_or_)
             _combine_shifted(grown, by_height[h], (dx, dy, 0), torch.Tensor.logical_or_)
     return grown
 
@@ -69,22 +69,29 @@ def dilate(mask: torch.Tensor, radius: float, ball: bool = False) -> torch.Tenso
 def max_filter(volume: torch.Tensor, radius: int) -> torch.Tensor:
     """(N, 1, X, Y, Z) float: the largest value of ``volume`` (N, 1, X, Y, Z) float within L-infinity distance
     ``radius`` (an int >= 1) of each voxel; beyond the volume counts as -inf. Separable, by shifted slices."""
-    return _separable(volume, int(radius), lambda a, b: torch.maximum(a, b, out=a))
+    return _separable(volume, int(radius), int(radius), lambda a, b: torch.maximum(a, b, out=a))
 
 
-def _separable(volume: torch.Tensor, r: int, combine) -> torch.Tensor:
-    """``combine`` (in place, a <- a op b) over the (2r + 1)^3 cube: one pass along each of the last three axes."""
+def window_or(mask: torch.Tensor, before: int, after: int) -> torch.Tensor:
+    """(..., X, Y, Z) bool: out[p] = OR of ``mask`` over the box p - before .. p + after on each of the last
+    three axes (beyond the volume: empty), by ORs of shifted slices, one axis after the other."""
+    return _separable(mask, before, after, torch.Tensor.logical_or_)
+
+
+def _separable(volume: torch.Tensor, before: int, after: int, combine) -> torch.Tensor:
+    """``combine`` (in place, a <- a op b) over the offsets -before..after on each of the last three axes."""
     for axis in (-3, -2, -1):
-        volume = _grown_along(volume, axis, r, combine)
+        volume = _grown_along(volume, axis, before, after, combine)
     return volume
 
 
-def _grown_along(volume: torch.Tensor, axis: int, r: int, combine) -> torch.Tensor:
-    """A new tensor: ``combine`` of ``volume`` over the offsets -r..r along ``axis`` (beyond it: nothing)."""
+def _grown_along(volume: torch.Tensor, axis: int, before: int, after: int, combine) -> torch.Tensor:
+    """A new tensor: ``combine`` of ``volume`` over the offsets -before..after along ``axis`` (beyond it: nothing)."""
     out = volume.clone()
     n = volume.shape[axis]
-    for d in range(1, min(r, n - 1) + 1):
+    for d in range(1, min(before, n - 1) + 1):  # out[i] with volume[i - d]
         combine(out.narrow(axis, d, n - d), volume.narrow(axis, 0, n - d))
+    for d in range(1, min(after, n - 1) + 1):  # out[i] with volume[i + d]
         combine(out.narrow(axis, 0, n - d), volume.narrow(axis, d, n - d))
     return out
 

@@ -10,7 +10,7 @@ from typing import NamedTuple
 
 import torch
 
-from ..grid import VoxelGrid, nearest_index
+from ..grid import VoxelGrid, nearest_index, window_or
 from ..motion import RigidMotion
 from ..scoring import OccupancyTarget
 
@@ -28,17 +28,10 @@ def tolerance_table(hull: torch.Tensor, tolerance: int) -> torch.Tensor:
         return hull
     t = int(tolerance)
     X, Y, Z = hull.shape
-    volume = torch.zeros(X + 2 * t, Y + 2 * t, Z + 2 * t, dtype=torch.bool, device=hull.device)
-    volume[t:t + X, t:t + Y, t:t + Z] = hull
-    # separable, by ORs of shifted slices (exact, and 50x faster on the CPU than a max pooling of floats):
-    # along each axis, out[i] = OR of volume[i .. i + 2t - 1]
-    for axis in range(3):
-        length = volume.shape[axis] - 2 * t + 1
-        out = volume.narrow(axis, 0, length).clone()
-        for k in range(1, 2 * t):
-            out.logical_or_(volume.narrow(axis, k, length))
-        volume = out
-    return volume
+    # table[i] = OR of hull[i - t .. i + t - 1] per axis: the window of the hull grown by one voxel at the top
+    grown = torch.zeros(X + 1, Y + 1, Z + 1, dtype=torch.bool, device=hull.device)
+    grown[:X, :Y, :Z] = hull
+    return window_or(grown, t, t - 1)
 
 
 def lands_inside(points: torch.Tensor, motions: RigidMotion, table: torch.Tensor, grid: VoxelGrid,

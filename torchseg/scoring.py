@@ -327,14 +327,21 @@ class ScoredRegion:
         gathered = torch.empty(c * V, dtype=tg.lookup.dtype, device=tg.device)
         sampled = torch.empty(c, V, **kw)
         out = torch.empty(K, **kw)
-        for k0 in range(0, K, c):
-            n = min(c, K - k0)
-            qn = torch.matmul(A[k0:k0 + n], self.homogeneous, out=q[:n])  # (n, 3, V) padded index + 1/2
+        # The views each block writes are taken once (and once more for a short last block):
+        # at V ~ 1e4 a block is ~90 us of kernels, and a dozen slices per block cost 15-20 %.
+        views = (q, flat.view(-1), flat, index, gathered, gathered.view(c, V), sampled)
+        for a, o in zip(A.split(c), out.split(c)):
+            n = a.shape[0]
+            if n < c:
+                views = (q[:n], flat[:n].view(-1), flat[:n], index[:n * V], gathered[:n * V],
+                         gathered[:n * V].view(n, V), sampled[:n])
+            qn, flat_1d, flat_n, idx, got, got_2d, samp = views
+            torch.matmul(a, self.homogeneous, out=qn)  # (n, 3, V) padded index + 1/2
             _clamp_to_padded(qn, tg.shape).floor_()
-            torch.matmul(tg.stride_row, qn, out=flat[:n])  # (n, 1, V)
-            idx = index[:n * V].copy_(flat[:n].view(-1))
-            got = torch.index_select(tg.lookup, 0, idx, out=gathered[:n * V])
-            self._reduce(sampled[:n].copy_(got.view(n, V)), out=out[k0:k0 + n])
+            torch.matmul(tg.stride_row, qn, out=flat_n)  # (n, 1, V)
+            idx.copy_(flat_1d)
+            torch.index_select(tg.lookup, 0, idx, out=got)
+            self._reduce(samp.copy_(got_2d), out=o)
         return out
 
     def _reduce(self, sampled: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:

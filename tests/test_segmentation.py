@@ -331,17 +331,24 @@ def test_resolution_gives_what_the_motions_cannot_tell_apart_to_the_nearer_core(
     assert float(flat.confidence[idx[:, 0], idx[:, 1], idx[:, 2]][clear].max()) < 0.05
 
 
-def test_no_surviving_seed_keeps_the_largest_component_and_says_so():
+def test_no_surviving_seed_keeps_the_nearest_component_and_says_so():
+    """Seeds all rejected: the piece next to them is kept, not a larger piece farther off (another segment's)."""
     from torchseg.errors import TorchsegWarning
 
     state, ref_hull, hulls, truth = _bars_state()
     x = state.hull_index[:, 0]
-    keep = (x <= 3) | (x >= 8)  # two pieces of the bars, the second larger
-    seeds = (x >= 4) & (x <= 7)  # every seed voxel outside them
-    with pytest.warns(TorchsegWarning, match="no seed voxel of a segment passed"):
-        got = segmentation._connected_to(state, keep, seeds, SegmentationConfig())
-    sizes = [int(((x <= 3) & keep).sum()), int(((x >= 8) & keep).sum())]
-    assert torch.equal(got, (x >= 8) if sizes[1] > sizes[0] else (x <= 3))
+    lo, hi = int(x.min()), int(x.max())
+    small, large = x <= lo + 1, x >= lo + 6  # two pieces of the bars, the far one larger
+    assert int(large.sum()) > int(small.sum()) > 0
+    seeds = (x >= lo + 2) & (x <= lo + 3)  # every seed voxel outside them: 1 voxel from the small piece, 3 from the other
+    with pytest.warns(TorchsegWarning, match="no seed voxel of a segment passed.*nearest its seeds"):
+        got = segmentation._connected_to(state, small | large, seeds, SegmentationConfig())
+    assert torch.equal(got, small)
+    # the piece within a voxel of the nearest counts too: both pieces one voxel from the seeds
+    seeds = x == lo + 3
+    got = segmentation._connected_to(state, (x <= lo + 2) | (x >= lo + 4), seeds, SegmentationConfig())
+    assert torch.equal(got, (x <= lo + 2) | (x >= lo + 4))
+    assert hi > lo + 6
 
 
 def test_resolution_frames_are_capped_evenly_in_time_in_fold_order():

@@ -89,15 +89,31 @@ def _components(state, voxels: torch.Tensor, connectivity: int) -> tuple[torch.T
 
 
 def _connected_to(state, keep: torch.Tensor, seeds: torch.Tensor, config) -> torch.Tensor:
-    """(V,) bool: the voxels of ``keep`` in connected components that hold a seed voxel."""
+    """(V,) bool: the voxels of ``keep`` in connected components that hold a seed voxel.
+
+    When every seed voxel was rejected (the seeds lie at the segment's points, on the surface, where mask noise
+    carves first), the components nearest the seeds are kept (those within one voxel of the nearest), with a
+    warning: never a component far from the segment, which would hand it another segment's voxels.
+    """
     labels, n = _components(state, keep, config.connectivity)
     if n == 0:
         return keep
     hit = labels[seeds & keep]
-    if hit.numel() == 0:  # the seeds were all rejected: keep the largest component
+    if hit.numel() == 0 and bool(seeds.any()):
+        pts = state.hull_points / state.grid.voxel_size
+        kept = keep.nonzero()[:, 0]
+        near = torch.cat([torch.cdist(p, pts[seeds]).min(1).values for p in pts[kept].split(8192)])
+        closest = float(near.min())
+        hit = labels[kept[near <= closest + 1]]
+        picked = components_with(labels, hit, n)
+        warnings.warn(f"segmentation: no seed voxel of a segment passed the consistency test; kept the component "
+                      f"nearest its seeds ({int(picked.sum())} voxels, {closest:.1f} voxels from them)",
+                      TorchsegWarning, stacklevel=2)
+        return picked
+    if hit.numel() == 0:  # no seeds at all: the largest component
         sizes = label_counts(labels, n)
         sizes[0] = 0
-        warnings.warn(f"segmentation: no seed voxel of a segment passed the consistency test; kept its largest "
-                      f"component ({int(sizes.max())} voxels), which may hold another's", TorchsegWarning, stacklevel=2)
+        warnings.warn(f"segmentation: a segment without seed voxels kept its largest component ({int(sizes.max())} "
+                      "voxels), which may hold another's", TorchsegWarning, stacklevel=2)
         return labels == sizes.argmax()
     return components_with(labels, hit, n)

@@ -340,7 +340,7 @@ def test_no_surviving_seed_keeps_the_nearest_component_and_says_so():
     lo, hi = int(x.min()), int(x.max())
     small, large = x <= lo + 1, x >= lo + 6  # two pieces of the bars, the far one larger
     assert int(large.sum()) > int(small.sum()) > 0
-    seeds = (x >= lo + 2) & (x <= lo + 3)  # every seed voxel outside them: 1 voxel from the small piece, 3 from the other
+    seeds = (x >= lo + 2) & (x <= lo + 3)  # all seeds outside them: 1 voxel from the small piece, 3 from the other
     with pytest.warns(TorchsegWarning, match="no seed voxel of a segment passed.*nearest its seeds"):
         got = segmentation._connected_to(state, small | large, seeds, SegmentationConfig())
     assert torch.equal(got, small)
@@ -592,3 +592,41 @@ def test_tolerance_table_says_whether_an_occupied_centre_lies_within_the_toleran
             got = table[tuple((q.floor().long() + 1).T)]
             expect = ((centres[None] - q[:, None]).abs() < t).all(-1).any(1)  # (400,)
             assert torch.equal(got, expect), (shape, t)
+
+
+def test_a_split_off_segment_keeps_its_parents_motion_only_where_its_points_moved_with_it(monkeypatch):
+    """``_estimate_or_follow``: a frame where the segment's 1-2 points moved with its guess (the motion of the
+    segment it split from) keeps the guess without a search; a frame where they did not is searched afresh, and so
+    is a segment with 3 points (its own closed-form fit is exact)."""
+    from torchseg.segmentation import motions as seg_motions
+
+    state, ref_hull, hulls, truth = _bars_state()
+    bar = state.segments[1]  # bar B slides 2 voxels a frame
+    true = {f: bar.motions[f] for f in state.folded[1:]}
+    searched = []
+    monkeypatch.setattr(seg_motions, "_estimate", lambda st, seg, f, c, m: searched.append(f))
+    config, motion_config = SegmentationConfig(), MotionSearchConfig()
+    bar.guesses = dict(true)
+    assert len(bar.points) == 3
+    assert not seg_motions._estimate_or_follow(state, bar, state.folded[1], config, motion_config)
+    assert searched == [state.folded[1]]
+    searched.clear()
+    bar.points = bar.points[:2]
+    # the guess is B's own motion: kept in every frame, scored, no search
+    bar.guesses = dict(true)
+    for f in state.folded[1:]:
+        bar.motions[f] = RigidMotion.identity(dtype=torch.float64)
+        assert seg_motions._estimate_or_follow(state, bar, f, config, motion_config)
+        assert torch.allclose(bar.motions[f].t, true[f].t) and 0.9 < bar.scores[f] <= 1.0
+    assert searched == []
+    # the guess is bar A's (it stays): B's points are 2f voxels from it, so every frame is searched
+    bar.guesses = {f: RigidMotion.identity(dtype=torch.float64) for f in state.folded[1:]}
+    kept = [seg_motions._estimate_or_follow(state, bar, f, config, motion_config) for f in state.folded[1:]]
+    assert kept == [False] * len(kept) and searched == state.folded[1:]
+    # a guess a quarter voxel off still counts as moving with it; no guess at all is searched
+    searched.clear()
+    f = state.folded[1]
+    bar.guesses = {f: RigidMotion(true[f].R, true[f].t + 0.25 * state.grid.voxel_size)}
+    assert seg_motions._estimate_or_follow(state, bar, f, config, motion_config)
+    bar.guesses = {}
+    assert not seg_motions._estimate_or_follow(state, bar, f, config, motion_config) and searched == [f]

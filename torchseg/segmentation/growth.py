@@ -9,7 +9,7 @@ import torch
 from ..labelling import label_counts
 from ..motion_search import region_near_points
 from .masks import _components, _update_masks
-from .motions import _estimate
+from .motions import _estimate, _estimate_or_follow
 from .state import _add_segment, _forget
 
 
@@ -35,8 +35,8 @@ def _follow_splits(state, clusters, config, motion_config) -> None:
         before = max(by_points.values(), key=lambda old: len(set(old.points) & set(points)), default=None)
         if before is not None and set(before.points) & set(points):
             seg.guesses = {f: m for f, m in before.motions.items() if f != state.reference_frame}
-        for frame in state.folded[1:]:  # a fresh history over the frames folded so far
-            _estimate(state, seg, frame, config, motion_config)
+        for frame in state.folded[1:]:  # a fresh history over the frames folded so far, or the parent's where
+            _estimate_or_follow(state, seg, frame, config, motion_config)  # the points still move with it
     _update_masks(state, config)
 
 

@@ -80,6 +80,39 @@ def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:
     _set_motion(state, seg, frame, motion, score)
 
 
+#: a split-off segment keeps the motion of the segment it came from in a folded frame where its points moved with
+#: that motion to within this many voxels (its clicks' noise is far less than a voxel at the presets' scale)
+FOLLOW_VOXELS = 0.5
+
+
+def _estimate_or_follow(state, seg: Segment, frame: int, config, motion_config) -> bool:
+    """``_estimate``, except in a frame where the segment's 1 or 2 present points both moved with its guess (the
+    motion of the segment it split from) to within ``FOLLOW_VOXELS``: there the guess is kept and scored, without
+    the axis or point search. Whether it was kept. (With 3 points or more the closed-form fit to its own points is
+    kept as before: the parent's, fitted to the other piece's points too, is off by up to ``FOLLOW_VOXELS`` there.)
+
+    A cluster splits once its points' distances have changed past their noise, which on slow motion comes many
+    folds after the pieces began to part: in the frames before, the parent's motion, fitted to all its points, is
+    the pieces' own, and searching each piece afresh in every folded frame made a late split cost a search per
+    frame (63 s for one split at fold 127 of the 300-frame humanoid)."""
+    guess = seg.guesses.get(frame)
+    ref_pts, cur_pts = _points(state, seg, frame)
+    present = ~(torch.isnan(ref_pts).any(-1) | torch.isnan(cur_pts).any(-1))
+    if guess is None or not 1 <= int(present.sum()) <= 2:  # with 3 points or more the segment's own fit is exact
+        _estimate(state, seg, frame, config, motion_config)
+        return False
+    guess = guess.to(device=ref_pts.device, dtype=ref_pts.dtype)
+    moved = (guess.R @ ref_pts[present].T).T + guess.t
+    if float((moved - cur_pts[present]).norm(dim=-1).max()) > FOLLOW_VOXELS * state.grid.voxel_size:
+        _estimate(state, seg, frame, config, motion_config)
+        return False
+    region = _region(state, seg, config, motion_config)
+    score = score_motion(region, _search_target(state, frame), state.grid, guess, motion_config,
+                         _search_target(state, state.reference_frame))
+    _set_motion(state, seg, frame, guess, score)
+    return True
+
+
 def _refine_subvoxel(state, seg: Segment, own: torch.Tensor, views: Views, config, motion_config) -> bool:
     """``refine_subvoxel`` of the folded frames that ``refine_motions`` selects and where 1 or 2 of the segment's
     points are present (the others it leaves as they are); whether there were any."""

@@ -101,8 +101,8 @@ def _connected_to(state, keep: torch.Tensor, seeds: torch.Tensor, config) -> tor
     hit = labels[seeds & keep]
     if hit.numel() == 0 and bool(seeds.any()):
         pts = state.hull_points / state.grid.voxel_size
-        kept = keep.nonzero()[:, 0]
-        near = torch.cat([torch.cdist(p, pts[seeds]).min(1).values for p in pts[kept].split(8192)])
+        kept, seed_pts = keep.nonzero()[:, 0], pts[seeds]
+        near = torch.cat([torch.cdist(p, seed_pts).min(1).values for p in pts[kept].split(8192)])
         closest = float(near.min())
         hit = labels[kept[near <= closest + 1]]
         picked = components_with(labels, hit, n)

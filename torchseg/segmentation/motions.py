@@ -89,7 +89,7 @@ def _estimate_or_follow(state, seg: Segment, frame: int, config, motion_config) 
     """``_estimate``, except in a frame where the segment's 1 or 2 present points both moved with its guess (the
     motion of the segment it split from) to within ``FOLLOW_VOXELS``: there the guess is kept and scored, without
     the axis or point search. Whether it was kept. (With 3 points or more the closed-form fit to its own points is
-    kept as before: the parent's, fitted to the other piece's points too, is off by up to ``FOLLOW_VOXELS`` there.)
+    made as before: the parent's, fitted to the other piece's points too, can be off by up to ``FOLLOW_VOXELS``.)
 
     A cluster splits once its points' distances have changed past their noise, which on slow motion comes many
     folds after the pieces began to part: in the frames before, the parent's motion, fitted to all its points, is
@@ -98,7 +98,7 @@ def _estimate_or_follow(state, seg: Segment, frame: int, config, motion_config) 
     guess = seg.guesses.get(frame)
     ref_pts, cur_pts = _points(state, seg, frame)
     present = ~(torch.isnan(ref_pts).any(-1) | torch.isnan(cur_pts).any(-1))
-    if guess is None or not 1 <= int(present.sum()) <= 2:  # with 3 points or more the segment's own fit is exact
+    if guess is None or not 1 <= int(present.sum()) <= 2:  # 3 points or more: its own closed-form fit
         _estimate(state, seg, frame, config, motion_config)
         return False
     guess = guess.to(device=ref_pts.device, dtype=ref_pts.dtype)

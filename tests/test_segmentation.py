@@ -346,7 +346,8 @@ def test_no_surviving_seed_keeps_the_nearest_component_and_says_so():
     assert torch.equal(got, small)
     # the piece within a voxel of the nearest counts too: both pieces one voxel from the seeds
     seeds = x == lo + 3
-    got = segmentation._connected_to(state, (x <= lo + 2) | (x >= lo + 4), seeds, SegmentationConfig())
+    with pytest.warns(TorchsegWarning, match="nearest its seeds"):
+        got = segmentation._connected_to(state, (x <= lo + 2) | (x >= lo + 4), seeds, SegmentationConfig())
     assert torch.equal(got, (x <= lo + 2) | (x >= lo + 4))
     assert hi > lo + 6
 

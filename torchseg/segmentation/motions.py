@@ -98,12 +98,12 @@ def _estimate_or_follow(state, seg: Segment, frame: int, config, motion_config) 
     guess = seg.guesses.get(frame)
     ref_pts, cur_pts = _points(state, seg, frame)
     present = ~(torch.isnan(ref_pts).any(-1) | torch.isnan(cur_pts).any(-1))
-    if guess is None or not 1 <= int(present.sum()) <= 2:  # 3 points or more: its own closed-form fit
-        _estimate(state, seg, frame, config, motion_config)
-        return False
-    guess = guess.to(device=ref_pts.device, dtype=ref_pts.dtype)
-    moved = (guess.R @ ref_pts[present].T).T + guess.t
-    if float((moved - cur_pts[present]).norm(dim=-1).max()) > FOLLOW_VOXELS * state.grid.voxel_size:
+    follows = guess is not None and 1 <= int(present.sum()) <= 2  # 3 points or more: its own closed-form fit
+    if follows:
+        guess = guess.to(device=ref_pts.device, dtype=ref_pts.dtype)
+        off = guess.apply(ref_pts[present]) - cur_pts[present]
+        follows = float(off.norm(dim=-1).max()) <= FOLLOW_VOXELS * state.grid.voxel_size
+    if not follows:
         _estimate(state, seg, frame, config, motion_config)
         return False
     region = _region(state, seg, config, motion_config)

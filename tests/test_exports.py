@@ -497,6 +497,27 @@ def test_voxel_inertials_of_the_presets_are_physical(models):
     assert got.mass.sum() == pytest.approx(1000.0 * 0.02**3 * int((models.labels["humanoid"] > 0).sum()))
 
 
+def test_joint_damping_is_the_inertia_moved_over_the_damping_time(models):
+    # brute force: every voxel of the joint's subtree, a cube of edge a, about the joint centre
+    syn, kin, _ = models["humanoid"]
+    labels, grid = models.labels["humanoid"], syn.grid()
+    inertials = voxel_inertials(labels, grid, kin.ids, density=1000.0)
+    got = physics.joint_damping(kin, inertials, time=0.5)
+    centres = grid.centres(dtype=torch.float64).numpy()
+    a = grid.voxel_size
+    m = 1000.0 * a**3
+    kinds = set()
+    for j in kin.joints:
+        below = physics._subtree(kin, j.child)  # segment ids
+        r = centres[np.isin(labels.numpy(), below)] - kin.pivots()[kin.index(j.child)].numpy()
+        about = m * ((r * r).sum() * np.eye(3) - r.T @ r) + len(r) * m * a**2 / 6 * np.eye(3)
+        axis = None if j.axis is None else np.asarray(j.axis)
+        want = axis @ about @ axis if axis is not None else np.linalg.eigvalsh(about)[-1]
+        assert got[j.child] == pytest.approx(want / 0.5, rel=1e-9)
+        kinds.add(j.type)
+    assert {"hinge", "ball"} <= kinds
+
+
 def test_convex_pieces_and_the_hull_fallback(monkeypatch):
     # an L of two boxes: CoACD cuts it into convex pieces that cover it
     L = trimesh.boolean.union([trimesh.creation.box((0.2, 0.05, 0.05)),
@@ -733,12 +754,18 @@ def test_mujoco_loads_replays_and_drops_the_mjcf(models, exported, preset):
         s = names.index(model.body(model.geom_bodyid[g]).name)
         obj = trimesh.load(paths["mjcf"].parent / "segments" / f"{kin.ids[s]}.obj", process=False)
         assert np.allclose([world.min(0), world.max(0)], obj.bounds, atol=1e-6)
-    for seconds in (1, 2, 3):  # dropped: finite after 1 s, at rest after 3 s
-        while data.time < seconds:
-            mujoco.mj_step(model, data)
-        assert np.isfinite(data.xpos).all() and np.isfinite(data.qvel).all()
-    assert np.linalg.norm(data.qvel[:3]) < 0.1 and np.abs(data.qvel).max() < 1.0
-    assert [w.number for w in data.warning] == [0] * len(data.warning)
+    # dropped from the zero configuration and from starts a micrometre off it: a fall's details are chaotic,
+    # so landing at rest once could be luck; finite after 1 s, at rest after 3 s, from every start
+    rng = np.random.default_rng(0)
+    for start in range(3):
+        mujoco.mj_resetData(model, data)
+        data.qpos[:3] += 1e-6 * rng.standard_normal(3) * (start > 0)
+        for seconds in (1, 2, 3):
+            while data.time < seconds:
+                mujoco.mj_step(model, data)
+            assert np.isfinite(data.xpos).all() and np.isfinite(data.qvel).all()
+        assert np.linalg.norm(data.qvel[:3]) < 0.1 and np.abs(data.qvel).max() < 1.0, start
+        assert [w.number for w in data.warning] == [0] * len(data.warning)
 
 
 @pytest.mark.parametrize("preset", ["arm_hand_noisy", "humanoid"])

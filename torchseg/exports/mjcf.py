@@ -58,7 +58,6 @@ def to_mjcf(kin: Kinematics, motions: RigidMotion, physics: PhysicalModel, mesh_
     ET.SubElement(root, "compiler", angle="radian", meshdir=".", autolimits="true")
     ET.SubElement(root, "option", gravity=f"0 0 {-9.81:g}", timestep="0.002")
     default = ET.SubElement(root, "default")
-    ET.SubElement(default, "joint", damping=f"{config.damping:.6g}")
     visual = ET.SubElement(default, "default", {"class": "visual"})
     ET.SubElement(visual, "geom", type="mesh", contype="0", conaffinity="0", group="1")
     collision = ET.SubElement(default, "default", {"class": "collision"})
@@ -88,10 +87,11 @@ def to_mjcf(kin: Kinematics, motions: RigidMotion, physics: PhysicalModel, mesh_
         elif j.type == "hinge":
             angles = values[jname]
             ET.SubElement(element, "joint", name=jname, type="hinge", axis=_vec(j.axis),
-                          range=f"{angles.min():.9g} {angles.max():.9g}")
+                          range=f"{angles.min():.9g} {angles.max():.9g}", damping=f"{physics.damping[sid]:.6g}")
         elif j.type == "ball":
             for axis_name, axis in _BALL_AXES:
-                ET.SubElement(element, "joint", name=f"{jname}_{axis_name}", type="hinge", axis=_vec(axis))
+                ET.SubElement(element, "joint", name=f"{jname}_{axis_name}", type="hinge", axis=_vec(axis),
+                              damping=f"{physics.damping[sid]:.6g}")
         inertial = physics.inertials
         ET.SubElement(element, "inertial", pos=_vec(inertial.com[s] - pivot[s]),
                       quat=_vec(quaternion_wxyz(inertial.axes[s])), mass=f"{inertial.mass[s]:.9g}",

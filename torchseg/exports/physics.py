@@ -11,6 +11,10 @@
 - **Collision geometry**: a few convex pieces per segment mesh from CoACD (or V-HACD);
   where neither gives a usable piece the convex hull of the whole mesh stands in, and the
   fallback is reported (``CollisionShapes.method`` and a warning).
+- **Joint damping**: the inertia a joint moves (its subtree about the joint centre, along a
+  hinge's axis or a ball's stiffest direction) divided by ``damping_time``: every joint's free
+  swing decays in about that time whatever the object's scale, and a dropped model comes to
+  rest (see ``ExportConfig.damping_time``).
 - **Joint limits**: the effort limit of a joint is ``effort_margin`` times the largest
   static torque gravity can put on it (its subtree's weight at the farthest reach of each
   segment's centre of mass, in N m); the velocity limit ``velocity_margin`` times the fastest
@@ -19,6 +23,7 @@
 
 from __future__ import annotations
 
+import threading
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -37,6 +42,8 @@ GRAVITY = 9.81
 #: Pieces of less volume than this fraction of their segment's mesh are dropped (slivers
 #: that simulators reject as degenerate).
 MIN_PIECE_FRACTION = 1e-4
+#: CoACD creates its logger on first use without a lock: two threads doing it at once abort the process
+_COACD_LOGGER = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -59,9 +66,12 @@ class ExportConfig:
     """velocity limit = this x the fastest joint turn seen in the capture"""
     min_velocity: float = 1.0
     """rad/s: smallest velocity limit written (a joint that barely moved still may)"""
-    damping: float = 0.1
-    """N m s/rad viscous damping of every joint, so that a dropped model comes to rest (0.01 lets the
-    light limbs of the humanoid preset blow up MuJoCo within 1.5 s at its 2 ms step)"""
+    damping_time: float = 0.5
+    """s: each joint's viscous damping (N m s/rad) is the inertia it moves divided by this, so that its free
+    swing decays in about this time at any scale. Dropped in MuJoCo, the humanoid preset then comes to rest
+    at 2.0 s from each of 40 starts a micrometre apart. With 0.1 N m s/rad on every joint, 8 of 60 such starts
+    were still moving at 3 s (a light shin chattering against its range on the floor); with 0.2 s here, a
+    stiff body rolls for 4.5 s"""
     dummy_mass_fraction: float = 0.01
     """mass of each of a ball joint's two intermediate URDF links, as a fraction of its child's"""
     floor: bool = True
@@ -69,9 +79,8 @@ class ExportConfig:
 
     def __post_init__(self):
         for name in ("density", "effort_margin", "velocity_margin", "min_velocity", "dummy_mass_fraction",
-                     "collision_threshold"):
+                     "collision_threshold", "damping_time"):
             check_number(f"export.{name}", getattr(self, name), above=0)
-        check_number("export.damping", self.damping, minimum=0)
         check_choice("export.collision", self.collision, COLLISION_METHODS)
         check_choice("export.mesh_format", self.mesh_format, MESH_FORMATS)
         check_number("export.collision_pieces", self.collision_pieces, integer=True, minimum=1)
@@ -137,6 +146,25 @@ def effort_limits(kin: Kinematics, inertials: Inertials, margin: float) -> dict[
     return out
 
 
+def joint_damping(kin: Kinematics, inertials: Inertials, time: float) -> dict[int, float]:
+    """Viscous damping (N m s/rad) of each joint, by child segment id: the moment of inertia it moves / ``time``.
+
+    The moment is that of every segment below the joint about the joint centre: along the axis
+    of a hinge, the largest principal moment for any other joint (a ball's three hinges take it).
+    """
+    pivots = kin.pivots().cpu().numpy()
+    out = {}
+    for j in kin.joints:
+        below = [kin.index(i) for i in _subtree(kin, j.child)]
+        d = inertials.com[below] - pivots[kin.index(j.child)]  # (B, 3)
+        shift = (d * d).sum(1)[:, None, None] * np.eye(3) - d[:, :, None] * d[:, None, :]  # parallel axes
+        about = (inertials.inertia[below] + inertials.mass[below, None, None] * shift).sum(0)  # (3, 3)
+        moment = float(np.asarray(j.axis) @ about @ np.asarray(j.axis)) if j.axis is not None \
+            else float(np.linalg.eigvalsh(about)[-1])
+        out[j.child] = moment / time
+    return out
+
+
 def velocity_limits(kin: Kinematics, values: dict[str, np.ndarray], frame_time: float, margin: float,
                     minimum: float) -> dict[int, float]:
     """Velocity limit (rad/s) of each joint, by child segment id, from ``joint_values`` (F,) per name."""
@@ -164,6 +192,8 @@ class PhysicalModel(NamedTuple):
     """N m per joint, by child segment id"""
     velocity: dict
     """rad/s per joint, by child segment id"""
+    damping: dict
+    """N m s/rad per joint, by child segment id"""
     config: ExportConfig
 
 
@@ -189,7 +219,8 @@ def physical_model(kin: Kinematics, motions, resolved: torch.Tensor, grid: Voxel
     values = joint_values(kin, motions)
     return PhysicalModel(inertials, [sh.pieces for sh in shapes], paths, [sh.method for sh in shapes],
                          effort_limits(kin, inertials, config.effort_margin),
-                         velocity_limits(kin, values, frame_time, config.velocity_margin, config.min_velocity), config)
+                         velocity_limits(kin, values, frame_time, config.velocity_margin, config.min_velocity),
+                         joint_damping(kin, inertials, config.damping_time), config)
 
 
 class CollisionShapes(NamedTuple):
@@ -234,7 +265,8 @@ def convex_pieces(mesh, method: str = "coacd", max_pieces: int = 4, threshold: f
 def _coacd(mesh, max_pieces: int, threshold: float) -> list[np.ndarray]:
     import coacd
 
-    coacd.set_log_level("error")
+    with _COACD_LOGGER:
+        coacd.set_log_level("error")
     parts = coacd.run_coacd(coacd.Mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)), threshold=threshold,
                             max_convex_hull=max_pieces, preprocess_resolution=30, resolution=1000,
                             mcts_iterations=50, mcts_max_depth=2, mcts_nodes=10, seed=0)

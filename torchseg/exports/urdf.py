@@ -80,14 +80,15 @@ def to_urdf(kin: Kinematics, motions: RigidMotion | None = None, mesh_paths=None
         p, c = kin.index(j.parent), kin.index(j.child)
         origin = pivot[c] - pivot[p]
         jname = f"{names[c]}_joint"
+        damping = None if physics is None else physics.damping[j.child]
         limits = {} if physics is None else {"effort": f"{physics.effort[j.child]:.6g}",
                                              "velocity": f"{physics.velocity[j.child]:.6g}"}
         if j.type == "hinge":
             if values is None:
-                _joint(robot, jname, "continuous", names[p], names[c], origin, j.axis, physics, limits)
+                _joint(robot, jname, "continuous", names[p], names[c], origin, j.axis, damping, limits)
             else:
                 angles = values[jname]
-                _joint(robot, jname, "revolute", names[p], names[c], origin, j.axis, physics,
+                _joint(robot, jname, "revolute", names[p], names[c], origin, j.axis, damping,
                        {"lower": f"{angles.min():.9g}", "upper": f"{angles.max():.9g}",
                         "effort": "0", "velocity": "0", **limits})
         elif j.type == "ball":
@@ -100,7 +101,7 @@ def to_urdf(kin: Kinematics, motions: RigidMotion | None = None, mesh_paths=None
                     _inertial(link, np.zeros(3), np.eye(3), m, np.full(3, moment))
             for k, (axis_name, axis) in enumerate(_BALL_AXES):
                 _joint(robot, f"{jname}_{axis_name}", "continuous", chain[k], chain[k + 1],
-                       origin if k == 0 else np.zeros(3), axis, physics, limits)
+                       origin if k == 0 else np.zeros(3), axis, damping, limits)
         else:
             if j.type == "undetermined":
                 robot.append(ET.Comment(f" {jname}: undetermined (moved too little to locate), written as fixed "))
@@ -144,7 +145,7 @@ def joint_values(kin: Kinematics, motions: RigidMotion) -> dict[str, np.ndarray]
     return out
 
 
-def _joint(robot: ET.Element, name: str, kind: str, parent: str, child: str, origin, axis, physics=None,
+def _joint(robot: ET.Element, name: str, kind: str, parent: str, child: str, origin, axis, damping=None,
            limit=None) -> None:
     joint = ET.SubElement(robot, "joint", name=name, type=kind)
     ET.SubElement(joint, "parent", link=parent)
@@ -154,8 +155,8 @@ def _joint(robot: ET.Element, name: str, kind: str, parent: str, child: str, ori
         ET.SubElement(joint, "axis", xyz=_vec(axis))
     if limit:
         ET.SubElement(joint, "limit", **limit)
-    if physics is not None and kind != "fixed":
-        ET.SubElement(joint, "dynamics", damping=f"{physics.config.damping:.6g}", friction="0")
+    if damping is not None:
+        ET.SubElement(joint, "dynamics", damping=f"{damping:.6g}", friction="0")
 
 
 def _inertial(link: ET.Element, com, axes, mass: float, principal) -> None:

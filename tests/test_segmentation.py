@@ -14,8 +14,9 @@ from torchseg.segmentation import CoverageFit, SegmentationConfig
 from torchseg.triangulation import tracks_from_points3d
 
 
-def _reference_energy(points, motions, hulls, grid, segment, voxel, q):
-    """1/(2T) sum_k |D_k - H_k|^2 with D_k splatted point by point and corner by corner."""
+def _reference_energy(points, motions, hulls, grid, segment, voxel, q, ignore=None):
+    """1/(2T) sum_k |D_k - H_k|^2 with D_k splatted point by point and corner by corner (over the cells
+    ``ignore`` (T, X, Y, Z) leaves in, where given)."""
     T = hulls.shape[0]
     total = q.new_zeros(())
     for t in range(T):
@@ -35,7 +36,8 @@ def _reference_energy(points, motions, hulls, grid, segment, voxel, q):
                 else:
                     outside = outside + w * q[p]
         h = hulls[t].reshape(-1).to(q.dtype)
-        total = total + sum((c - h[i]) ** 2 for i, c in enumerate(cover)) + 2 * outside
+        left_out = ignore[t].reshape(-1) if ignore is not None else torch.zeros(h.shape, dtype=torch.bool)
+        total = total + sum((c - h[i]) ** 2 for i, c in enumerate(cover) if not left_out[i]) + 2 * outside
     return total / (2 * T)
 
 
@@ -70,6 +72,26 @@ def test_coverage_gradient_is_the_gradient_of_the_energy(seed):
     mixed = CoverageFit(points, motions, hulls, grid, segment, voxel, chunk_bytes=one)
     assert [local is None for *_, local in mixed._frame] == [False, True]
     assert torch.allclose(mixed.gradient(q), q_ref.grad, atol=1e-10)
+
+
+@pytest.mark.parametrize("chunk_bytes", [256 * 2**20, 2048])
+def test_coverage_leaves_out_the_ignored_cells(chunk_bytes):
+    """Cells left out (the hull's noisy surface) cost nothing either way: the gradient is the energy's over
+    the other cells, with fixed pairs and with corners recomputed too."""
+    points, motions, hulls, grid, segment, voxel, q = _random_problem(3)
+    ignore = torch.rand(hulls.shape, generator=torch.Generator().manual_seed(4)) < 0.3
+    q_ref = q.clone().requires_grad_(True)
+    _reference_energy(points, motions, hulls, grid, segment, voxel, q_ref, ignore).backward()
+    fit = CoverageFit(points, motions, hulls, grid, segment, voxel, chunk_bytes, ignore=ignore)
+    assert torch.allclose(fit.gradient(q), q_ref.grad, atol=1e-10)
+    everything = CoverageFit(points, motions, hulls, grid, segment, voxel, chunk_bytes).gradient(q)
+    assert not torch.allclose(everything, q_ref.grad, atol=1e-6)  # the left-out cells did count before
+    single = torch.bincount(voxel, minlength=points.shape[0])[voxel] == 1
+    fixed = CoverageFit(points, motions, hulls, grid, segment, voxel, chunk_bytes, fixed=single, ignore=ignore)
+    q1 = torch.where(single, torch.ones_like(q), q)
+    q1_ref = q1.clone().requires_grad_(True)
+    _reference_energy(points, motions, hulls, grid, segment, voxel, q1_ref, ignore).backward()
+    assert torch.allclose(fixed.gradient(q1)[~single], q1_ref.grad[~single], atol=1e-10)
 
 
 @pytest.mark.parametrize("chunk_bytes", [256 * 2**20, 2048])
@@ -131,6 +153,33 @@ def test_resolution_rebuilds_the_hull_where_every_voxel_is_claimed_twice():
     assert torch.equal(seg.resolved[ref_hull].long(), truth[ref_hull])
     assert float(seg.confidence[ref_hull].min()) > 0.5
     assert torch.equal(seg.resolved == -1, ~ref_hull)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_resolution_under_noisy_hulls_leaves_their_surface_out(seed):
+    """Masks a voxel off: half of every frame's surface voxels carved at random. Fitted there, the coverage
+    term hands a bar's carved surface to the other bar (5-8 % of the voxels wrong); with the capture's
+    tolerance at 2 voxels (the noise ``choose_tolerance`` measures) the surface is left out, and every voxel
+    goes to its own bar."""
+    from torchseg.grid import dilate
+    from torchseg.segmentation.resolution import _noise_band, _resolve
+
+    g = torch.Generator().manual_seed(seed)
+    right = {}
+    for tolerance in (1, 2):
+        state, ref_hull, hulls, truth = _bars_state()
+        for f in state.folded[1:]:
+            surface = hulls[f] & dilate(~hulls[f], 1)
+            state.hulls[f] = hulls[f] & ~(surface & (torch.rand(hulls[f].shape, generator=g) < 0.5))
+        state.masks[:] = True
+        state.tolerance = tolerance
+        got, _ = _resolve(state, SegmentationConfig())
+        idx = state.hull_index
+        right[tolerance] = float(((got + 1) == truth[idx[:, 0], idx[:, 1], idx[:, 2]]).double().mean())
+    assert right[2] == 1.0 and right[1] < 0.97, right
+    assert _noise_band(state, state.folded[1:]).shape == (len(state.folded) - 1, *ref_hull.shape)
+    state.tolerance = 1
+    assert _noise_band(state, state.folded[1:]) is None  # clean masks: every cell counts
 
 
 def test_resolution_keeps_to_the_segments_that_claim_a_voxel():

@@ -8,7 +8,7 @@ import math
 
 import torch
 
-from ..grid import VoxelGrid
+from ..grid import VoxelGrid, dilate
 from ..motion import RigidMotion
 from .consistency import _consistent_rows
 from .masks import _cores
@@ -25,7 +25,11 @@ def _resolve(state, config) -> tuple[torch.Tensor, torch.Tensor]:
                +  proximity sum_(s,v) q_sv max(0, g_sv - min_s' g_s'v - margin)
 
     where D_k is the trilinear splat of every voxel, weighted by q, moved by its segments'
-    motions to frame k, H_k the frame-k hull, and u~v face neighbours in the hull. A voxel
+    motions to frame k, H_k the frame-k hull, and u~v face neighbours in the hull. Where the
+    capture's masks are noisy (the consistency tolerance above one voxel, ``choose_tolerance``),
+    the cells of H_k within tolerance - 1 voxels of its surface are left out of the sum
+    (``_noise_band``): there the hull's surface is where the noise put it, and fitting it would
+    hand surface voxels to whichever segment moves them inward. A voxel
     given to the wrong segment lands where another segment already is and leaves a hole
     where it belongs, in every frame where the motions differ; near a joint, where both
     motions put it in the same place, the data term is flat and the smoothness term
@@ -58,7 +62,7 @@ def _resolve(state, config) -> tuple[torch.Tensor, torch.Tensor]:
         motions = RigidMotion.stack([RigidMotion.stack([seg.motions[f] for f in frames]) for seg in state.segments])
         single = (allowed.sum(0) == 1)[vox_of]  # pairs whose weight stays 1
         coverage = CoverageFit(state.hull_points, motions, hulls, state.grid, seg_of, vox_of, config.chunk_bytes,
-                               fixed=single, mass=mass)
+                               fixed=single, mass=mass, ignore=_noise_band(state, frames))
     neighbours = _face_neighbours(state)
     proximity = None
     if config.resolution_proximity:
@@ -98,6 +102,20 @@ def _core_distances(state, config, chunk: int = 4096) -> torch.Tensor:
         if c.shape[0]:
             out[s] = torch.cat([torch.cdist(p, c).min(1).values for p in pts.split(chunk)])
     return out.clamp_max(1e3 * state.grid.voxel_size) / state.grid.voxel_size
+
+
+def _noise_band(state, frames: list[int]) -> torch.Tensor | None:
+    """(T, X, Y, Z) bool: the cells of each frame's hull within ``tolerance - 1`` voxels of its surface (inside
+    or out), which the coverage term leaves out; None where the tolerance is one voxel (clean masks).
+
+    The consistency test lets a moved voxel land up to ``tolerance`` voxels outside a frame's hull, the
+    noise the capture's masks showed (``choose_tolerance``); so much of each hull's surface is noise, on
+    either side of it (a mask off by a pixel or two carves some views in and leaves others out)."""
+    r = state.tolerance - 1
+    if r < 1 or not frames:
+        return None
+    hulls = torch.stack([state.hulls[f] for f in frames])
+    return dilate(hulls, r) & dilate(~hulls, r)
 
 
 def _allowed(state, config) -> torch.Tensor:
@@ -146,21 +164,24 @@ class CoverageFit:
 
     fixed (P,) bool, optional: pairs whose weight stays 1 (a voxel only one segment may
     take). Their splat is taken off the targets once, so each call splats and gathers only
-    the other pairs; their gradient entries are 0.
+    the other pairs; their gradient entries are 0. ignore (T, X, Y, Z) bool, optional: cells
+    left out of the sum (neither covering them nor leaving them empty costs anything).
     """
 
     PAIR_BYTES = 512  # corner indices, weights and their intermediates per pair
 
     def __init__(self, points: torch.Tensor, motions: RigidMotion, hulls: torch.Tensor, grid: VoxelGrid,
                  segment: torch.Tensor, voxel: torch.Tensor, chunk_bytes: int = 256 * 2**20,
-                 fixed: torch.Tensor | None = None, mass: torch.Tensor | None = None):
+                 fixed: torch.Tensor | None = None, mass: torch.Tensor | None = None,
+                 ignore: torch.Tensor | None = None):
         self.points, self.motions, self.grid = points, motions, grid
         self.mass = mass
         self.free = None if fixed is None else (~fixed).nonzero()[:, 0]
         self.cells = hulls[0].numel()
         T = hulls.shape[0]
-        # the hull of each frame, with one cell more for everything beyond the grid
+        # the hull of each frame, with one cell more for everything beyond the grid (always counted)
         targets = torch.cat([hulls.reshape(T, -1), hulls.new_zeros(T, 1)], 1).to(points.dtype)
+        counted = None if ignore is None else torch.cat([~ignore.reshape(T, -1), ignore.new_ones(T, 1)], 1)
         self.frames = T
         step = max(1, chunk_bytes // self.PAIR_BYTES)
         if fixed is not None:  # the fixed pairs' coverage, taken off the targets once
@@ -175,7 +196,8 @@ class CoverageFit:
         # each frame over only the cells its pairs reach; the corners kept for as many frames as fit the budget
         per_frame = max(1, segment.shape[0] * 8 * (8 + points.element_size()))
         kept = min(T, chunk_bytes // per_frame)
-        self._frame = [self._compact(t, targets[t], keep=t < kept) for t in range(T)]
+        self._frame = [self._compact(t, targets[t], None if counted is None else counted[t], keep=t < kept)
+                       for t in range(T)]
 
     def _corners(self, t: int, chunk: slice) -> tuple[torch.Tensor, torch.Tensor]:
         R = self.motions.R[:, t].to(self.points.dtype)
@@ -183,16 +205,18 @@ class CoverageFit:
         lin, w = _splat_corners(self.points, R, off, self.grid, self.segment[chunk], self.voxel[chunk], self.cells)
         return lin, (w if self.mass is None else w * self.mass[self.voxel[chunk]][:, None])
 
-    def _compact(self, t: int, target: torch.Tensor, keep: bool):
-        """Frame t over only the cells the pairs reach: (target (U,), beyond (U,) bool, cells (U,) sorted flat
-        indices, and [(local index (p, 8), w (p, 8))] per chunk where kept, else None)."""
+    def _compact(self, t: int, target: torch.Tensor, counted: torch.Tensor | None, keep: bool):
+        """Frame t over only the cells the pairs reach: (target (U,), beyond (U,) bool, counted (U,) float
+        (0 where left out) or None, cells (U,) sorted flat indices, and [(local index (p, 8), w (p, 8))] per
+        chunk where kept, else None)."""
         corners = [self._corners(t, c) for c in self.chunks]
         cells, inverse = torch.unique(torch.cat([lin.reshape(-1) for lin, _ in corners]), return_inverse=True)
         local = None
         if keep:
             sizes = [lin.numel() for lin, _ in corners]
             local = [(i.reshape(-1, 8), w) for i, (_, w) in zip(inverse.split(sizes), corners)]
-        return target[cells], cells == self.cells, cells, local
+        counted = None if counted is None else counted[cells].to(target.dtype)
+        return target[cells], cells == self.cells, counted, cells, local
 
     def gradient(self, q: torch.Tensor) -> torch.Tensor:
         """(P,) the gradient of the coverage term at the assignment weights q (P,)."""
@@ -205,13 +229,14 @@ class CoverageFit:
     def _gradient(self, q: torch.Tensor) -> torch.Tensor:
         grad = torch.zeros_like(q)
         for t in range(self.frames):  # a loop over frames; pairs are batched in chunks
-            target, beyond, cells, local = self._frame[t]
+            target, beyond, counted, cells, local = self._frame[t]
             if local is None:  # recomputed, mapped to the frame's cells: the same indices as kept ones
                 local = [(torch.searchsorted(cells, lin), w) for lin, w in (self._corners(t, c) for c in self.chunks)]
             cover = torch.zeros_like(target)
             for (lin, w), c in zip(local, self.chunks):
                 cover.index_add_(0, lin.reshape(-1), (w * q[c, None]).reshape(-1))
-            residual = torch.where(beyond, 1.0, cover - target)
+            residual = cover - target if counted is None else (cover - target) * counted
+            residual = torch.where(beyond, 1.0, residual)
             for (lin, w), c in zip(local, self.chunks):
                 grad[c] += (residual.index_select(0, lin.reshape(-1)).view_as(w) * w).sum(1)
         return grad / self.frames

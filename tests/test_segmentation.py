@@ -318,6 +318,87 @@ def test_refine_history_refines_every_frame_against_the_final_voxels():
         assert float((m.apply(p[None])[0] - (p + shifts[f].double())).norm()) < 1e-6  # still about its point
 
 
+def _noisy_still_bar(seed, frames=12, sigma=0.002, points=None):
+    """Bar A of the sliding bars, still, with 4 points (or ``points`` (P, 3)) clicked with ``sigma`` (m) of noise in
+    every frame, the reference too; each frame's motion the closed-form fit from the reference clicks to its own."""
+    from torchseg.motion_search import robust_kabsch
+
+    grid, ref_hull, hulls, *_ = _sliding_bars(frames)
+    g = torch.Generator().manual_seed(seed)
+    true = points if points is not None else torch.tensor(
+        [[0.06, 0.05, 0.05], [0.16, 0.05, 0.05], [0.06, 0.11, 0.05], [0.07, 0.05, 0.11]], dtype=torch.float64)
+    pts = true + sigma * torch.randn(frames, *true.shape, generator=g, dtype=torch.float64)
+    state = segmentation.start(ref_hull, grid, tracks_from_points3d(pts), 0, (tuple(range(true.shape[0])),))
+    seg = state.segments[0]
+    for f in range(1, frames):
+        state.hulls[f] = ref_hull
+        state.folded.append(f)
+        seg.motions[f], _ = robust_kabsch(pts[0], pts[f])
+        seg.scores[f] = 1.0
+    return state, seg, pts
+
+
+def test_closed_form_fits_are_redone_to_the_points_body_positions():
+    """A still bar whose 4 points are clicked 2 mm off in every frame, one of them missing in each frame after
+    the reference: each frame's fit from the reference clicks of its 3 rests on them alone; refitted to the
+    points' body positions (averaged over the frames) the 3 carry the pose of all 4, and over 16 captures the
+    mean rotation error falls (4.08 -> 3.79 degrees measured). With every point in every frame the reference
+    pose's own error, which every frame shares, is all there is, and the refit leaves the error as it was."""
+    import math
+
+    from torchseg.motion import rotation_angle
+    from torchseg.motion_search import robust_kabsch
+
+    errors = {True: ([], []), False: ([], [])}
+    for occluded in (True, False):
+        for seed in range(16):
+            state, seg, pts = _noisy_still_bar(seed)
+            frames = state.folded[1:]
+            if occluded:
+                g = torch.Generator().manual_seed(100 + seed)
+                for f in frames:
+                    k = int(torch.randint(4, (1,), generator=g))
+                    state.tracks.points[f, k] = math.nan
+                    state.tracks.present[f, k] = False
+                    seen = state.tracks.present[f]
+                    seg.motions[f], _ = robust_kabsch(pts[0][seen], pts[f][seen])
+            before, after = errors[occluded]
+            before.append(torch.stack([rotation_angle(seg.motions[f].R) for f in frames]))
+            assert segmentation.motions._refit_to_body(state, seg, SegmentationConfig(), MotionSearchConfig())
+            after.append(torch.stack([rotation_angle(seg.motions[f].R) for f in frames]))
+            assert all(0 < seg.scores[f] <= 1 for f in frames)
+            assert torch.equal(seg.motions[0].R, torch.eye(3, dtype=seg.motions[0].R.dtype))  # the reference stays
+    ratio = {k: float(torch.cat(a).mean() / torch.cat(b).mean()) for k, (b, a) in errors.items()}
+    assert ratio[True] < 0.96 and abs(ratio[False] - 1) < 0.01, ratio
+
+
+def test_body_refit_leaves_out_a_wrong_click_and_collinear_points():
+    """One click 5 cm off in one frame (its fit from the other 3 points, as the robust fit gives it): left out
+    of the body positions and of that frame's refit: the other frames' motions stay within a degree of the same
+    capture's without it, and that frame's within the noise of 3 points of the truth (6.3 degrees from the
+    reference clicks of those 3; with the wrong click kept, 18.8); points on a line (a rotation about it
+    unseen): no frame is refitted."""
+    from torchseg.motion import rotation_angle
+    from torchseg.motion_search import robust_kabsch
+
+    clean, seg_clean, _ = _noisy_still_bar(0)
+    assert segmentation.motions._refit_to_body(clean, seg_clean, SegmentationConfig(), MotionSearchConfig())
+    state, seg, pts = _noisy_still_bar(0)
+    state.tracks.points[5, 2] += torch.tensor([0.05, 0.0, 0.0], dtype=state.tracks.points.dtype)
+    seg.motions[5], inliers = robust_kabsch(pts[0], state.tracks.points[5].double())
+    assert inliers.tolist() == [True, True, False, True]
+    assert segmentation.motions._refit_to_body(state, seg, SegmentationConfig(), MotionSearchConfig())
+    for f in state.folded[1:]:  # frame 5 on 3 points, the others as without it
+        a, b = seg.motions[f], seg_clean.motions[f]
+        off = float(rotation_angle(a.R.transpose(-1, -2) @ b.R) if f != 5 else rotation_angle(a.R))
+        assert off < (1.0 if f != 5 else 10.0) * torch.pi / 180, (f, off)
+    line = torch.tensor([[0.06, 0.07, 0.07], [0.10, 0.07, 0.07], [0.14, 0.07, 0.07]], dtype=torch.float64)
+    state, seg, _ = _noisy_still_bar(1, points=line, sigma=0.0005)
+    before = dict(seg.motions)
+    assert not segmentation.motions._refit_to_body(state, seg, SegmentationConfig(), MotionSearchConfig())
+    assert all(seg.motions[f] is before[f] for f in before)
+
+
 def test_refine_history_with_views_refines_the_point_segments_on_finer_hulls(monkeypatch):
     """With views, the segments with 1 or 2 points (here bar B, not bar A with 3) go through
     ``refine_subvoxel`` over the folded frames, and its motions replace theirs with fresh scores."""
@@ -351,7 +432,8 @@ def test_refine_history_with_views_refines_the_point_segments_on_finer_hulls(mon
     assert calls[0][3:] == ((1, 3), (F, 1, 3))
     b = state.segments[1]
     for f in range(1, F):
-        assert state.segments[0].motions[f] is a_before[f]  # 3 points: fixed by them
+        a = state.segments[0].motions[f]  # 3 exact points: fixed by them (refitted to the same motion)
+        assert torch.allclose(a.R, a_before[f].R, atol=1e-9) and torch.allclose(a.t, a_before[f].t, atol=1e-9)
         assert float((b.motions[f].t - b_before[f].t)[2]) > 0.5e-3  # the finer refinement's motion, kept
         assert 0 < b.scores[f] <= 1 and b.scores[f] != 0.5
 

@@ -12,7 +12,7 @@ from ..errors import TorchsegWarning
 from ..frame_order import towards_reference
 from ..grid import dilate
 from ..hull import Views
-from ..motion import RigidMotion
+from ..motion import RigidMotion, kabsch
 from ..motion_search import (
     MotionSearchConfig,
     estimate_motion,
@@ -42,6 +42,8 @@ def refine_history(state: SegmentationState, config: SegmentationConfig,
     if config.refine_motions == "never" or len(state.folded) < 2:
         return state
     changed = False
+    for seg in state.segments:  # first the closed-form fits, to the points' body positions over every frame
+        changed |= _refit_to_body(state, seg, config, motion_config)
     # the own regions are fixed until the masks are updated at the end, and each refinement reads only its own
     # segment's motion: frames outermost, so that each frame's hull is read and prepared once for every segment
     owns = [(seg, own) for seg in state.segments if (own := _own_region_to_score(state, seg, config)) is not None]
@@ -57,6 +59,60 @@ def refine_history(state: SegmentationState, config: SegmentationConfig,
     if changed:
         _update_masks(state, config)
     return state
+
+
+#: rounds of ``_refit_to_body`` (body positions, then the fits to them); the second and third change little
+BODY_ROUNDS = 3
+
+
+def _refit_to_body(state, seg: Segment, config, motion_config) -> bool:
+    """Redo the closed-form fits of a segment with 3 points or more to its points' body positions: each point's
+    position in reference coordinates averaged over the folded frames that saw it (its observation there moved
+    back by the frame's motion), a round or three. Whether any frame was refitted.
+
+    Each frame's fit took the points present in it from where they were clicked at the reference frame. Where
+    some are missing (occluded, or seen by too few views), the fit rests on the reference clicks of the rest,
+    which place the segment less well than all of them do: their noise turns it (a forearm's 3 points, 3 cm
+    from its axis with 3-5 mm of noise, 5-8 degrees about its axis). Fitted to the body positions, every
+    frame's subset stands in for the whole set (the body carries the pose of all its points at the reference).
+    What stays is the error of the reference pose itself, which every frame shares: no other frame sees it
+    (with every point in every frame this changes nothing but the averaged shape noise). The reference frame
+    keeps the identity; an observation farther than ``inlier_distance`` from its body position (a wrong
+    click) is left out of both; a frame refits where 3 such points remain and are not collinear
+    (``degenerate_distance``, as ``estimate_motion`` decides), else keeps its motion."""
+    if len(seg.points) < 3 or len(state.folded) < 2:
+        return False
+    frames = state.folded  # the reference first
+    pts = state.tracks.points[frames][:, list(seg.points)].to(torch.float64)  # (T, P, 3)
+    present = ~torch.isnan(pts).any(-1)
+    observed = torch.nan_to_num(pts)
+    motions = RigidMotion.stack([seg.motions[f] for f in frames]).to(dtype=torch.float64)
+    refit = torch.zeros(len(frames), dtype=torch.bool, device=pts.device)
+    inlier = present
+    for _ in range(BODY_ROUNDS):
+        local = motions.inverse().apply(observed)  # (T, P, 3): every observation in reference coordinates
+        w = inlier.to(pts.dtype)
+        body = (local * w[..., None]).sum(0) / w.sum(0).clamp_min(1)[:, None]  # (P, 3)
+        inlier = present & ((local - body).norm(dim=-1) <= motion_config.inlier_distance)
+        w = inlier.to(pts.dtype)
+        centred = (body - (body * w[..., None]).sum(1, keepdim=True) / w.sum(1).clamp_min(1)[:, None, None])
+        spread = torch.linalg.svdvals(centred * w[..., None])[:, 1] / w.sum(1).clamp_min(1).sqrt()  # (T,)
+        refit = (w.sum(1) >= 3) & (spread >= motion_config.degenerate_distance)
+        refit[0] = False  # the reference frame
+        if not bool(refit.any()):
+            return False
+        fit = kabsch(body.expand_as(observed), observed, w)
+        motions = RigidMotion(torch.where(refit[:, None, None], fit.R, motions.R),
+                              torch.where(refit[:, None], fit.t, motions.t))
+    region = _region(state, seg, config, motion_config)
+    known = seg.motions[state.reference_frame]
+    ref_target = _search_target(state, state.reference_frame)
+    for k in refit.nonzero()[:, 0].tolist():  # a loop over frames (~10-300); voxels stay batched
+        m = RigidMotion(motions.R[k], motions.t[k]).to(device=known.device, dtype=known.dtype)
+        f = frames[k]
+        _set_motion(state, seg, f, m, score_motion(region, _search_target(state, f), state.grid, m, motion_config,
+                                                   ref_target))
+    return True
 
 
 def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:

@@ -150,7 +150,7 @@ def joint_damping(kin: Kinematics, inertials: Inertials, time: float) -> dict[in
     """Viscous damping (N m s/rad) of each joint, by child segment id: the moment of inertia it moves / ``time``.
 
     The moment is that of every segment below the joint about the joint centre: along the axis
-    of a hinge, the largest principal moment for any other joint (a ball's three hinges take it).
+    of a hinge; for a ball the largest principal moment (each of its three hinges takes it).
     """
     pivots = kin.pivots().cpu().numpy()
     out = {}

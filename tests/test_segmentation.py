@@ -160,7 +160,7 @@ def test_resolution_under_noisy_hulls_leaves_their_surface_out(seed):
     """Masks a voxel off: half of every frame's surface voxels carved at random. Fitted there, the coverage
     term hands a bar's carved surface to the other bar (5-8 % of the voxels wrong); with the capture's
     tolerance at 2 voxels (the noise ``choose_tolerance`` measures) the surface is left out, and every voxel
-    goes to its own bar."""
+    goes to its own bar (at least 99 % asserted)."""
     from torchseg.grid import dilate
     from torchseg.segmentation.resolution import _noise_band, _resolve
 
@@ -176,7 +176,7 @@ def test_resolution_under_noisy_hulls_leaves_their_surface_out(seed):
         got, _ = _resolve(state, SegmentationConfig())
         idx = state.hull_index
         right[tolerance] = float(((got + 1) == truth[idx[:, 0], idx[:, 1], idx[:, 2]]).double().mean())
-    assert right[2] == 1.0 and right[1] < 0.97, right
+    assert right[2] >= 0.99 and right[1] < 0.97, right  # measured 1.0 and 0.92-0.95 (a near tie may flip a voxel)
     assert _noise_band(state, state.folded[1:]).shape == (len(state.folded) - 1, *ref_hull.shape)
     state.tolerance = 1
     assert _noise_band(state, state.folded[1:]) is None  # clean masks: every cell counts

@@ -179,7 +179,17 @@ def test_resolution_under_noisy_hulls_leaves_their_surface_out(seed):
     assert right[2] >= 0.99 and right[1] < 0.97, right  # measured 1.0 and 0.92-0.95 (a near tie may flip a voxel)
     assert _noise_band(state, state.folded[1:]).shape == (len(state.folded) - 1, *ref_hull.shape)
     state.tolerance = 1
-    assert _noise_band(state, state.folded[1:]) is None  # clean masks: every cell counts
+    assert _noise_band(state, state.folded[1:]) is None  # the grid's margin alone: every cell counts
+
+
+def test_least_tolerance_is_the_larger_of_the_voxel_margin_and_the_physical_one():
+    """``tolerance_m`` (2 cm) to the nearest whole voxel, at least ``tolerance_voxels``: 2 voxels at 1 cm,
+    1 at 2 cm (and at 3 cm: never under the grid's margin), 4 at 5 mm, 3 at 7 mm; 0 m leaves the voxel margin."""
+    config = SegmentationConfig()
+    got = {v: config.least_tolerance(v) for v in (0.03, 0.02, 0.013, 0.01, 0.007, 0.005)}
+    assert got == {0.03: 1, 0.02: 1, 0.013: 2, 0.01: 2, 0.007: 3, 0.005: 4}
+    assert SegmentationConfig(tolerance_m=0).least_tolerance(0.005) == 1
+    assert SegmentationConfig(tolerance_voxels=3).least_tolerance(0.01) == 3
 
 
 def test_resolution_keeps_to_the_segments_that_claim_a_voxel():
@@ -522,7 +532,7 @@ def _bars_folded_through_tolerance(hulls, config, wrong_b=0.0, wrong_both=0.0):
 def test_tolerance_grows_with_the_hull_noise_only():
     """Clean hulls keep the least tolerance; hulls eroded by a voxel all round (every mask a pixel in) cut
     the bars' surfaces under their true motions, and the capture's tolerance grows to 2, every folded
-    frame's table with it. Off (noise_share 0) or capped (max_tolerance_voxels 1) it stays 1."""
+    frame's table with it. Off (noise_share 0) or capped (noise_tolerance_voxels 0) it stays 1."""
     from torchseg.grid import dilate
 
     _, _, hulls, _, _, _, _ = _sliding_bars()
@@ -544,7 +554,15 @@ def test_tolerance_grows_with_the_hull_noise_only():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         segmentation.warn_if_raised(clean, config)
-    assert _bars_folded_through_tolerance(eroded, SegmentationConfig(max_tolerance_voxels=1)).tolerance == 1
+    assert _bars_folded_through_tolerance(eroded, SegmentationConfig(noise_tolerance_voxels=0)).tolerance == 1
+    # a physical margin of two of these voxels is the least: the clean hulls keep it, and nothing is said
+    wide = SegmentationConfig(tolerance_m=0.04)
+    at_least = _bars_folded_through_tolerance(hulls, wide)
+    assert at_least.tolerance == 2
+    assert all(torch.equal(at_least.targets[f], segmentation.tolerance_table(hulls[f], 2)) for f in at_least.folded[1:])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        segmentation.warn_if_raised(at_least, wide)
 
 
 def test_one_wrong_fit_does_not_loosen_the_tolerance():

@@ -2,14 +2,14 @@
 
 For every segment and folded frame k, each reference hull voxel moved by the segment's
 motion ``frame_k_from_ref`` must land inside the frame-k hull dilated by
-the capture's tolerance: ``tolerance_voxels`` (the discretisation margin), more where the hulls
-are noisier than that (``choose_tolerance``). A segment's candidate mask is the set
-of hull voxels consistent in every folded frame (frames where the segment's own core is
-mostly inconsistent are taken as a failed motion estimate and skipped, so one bad frame
-cannot erase a segment), restricted to the connected components that hold the segment's
-seeds (the voxels at its observation points). Masks only shrink as frames accrue, so the
-region claimed by two segments near a joint shrinks. Labels (FORMAT.md): -1 outside the
-hull, 0 unassigned, -2 ambiguous, k >= 1 segment k. Past the paper, a final resolution
+the capture's tolerance: ``tolerance_voxels`` (the discretisation margin) or ``tolerance_m`` (a
+physical margin, 2 voxels at 1 cm), more where the hulls are noisier than that (``choose_tolerance``).
+A segment's candidate mask is the set of hull voxels consistent in every folded frame
+(frames where the segment's own core is mostly inconsistent are taken as a failed motion
+estimate and skipped, so one bad frame cannot erase a segment), restricted to the connected
+components that hold the segment's seeds (the voxels at its observation points). Masks only
+shrink as frames accrue, so the region claimed by two segments near a joint shrinks. Labels
+(FORMAT.md): -1 outside the hull, 0 unassigned, -2 ambiguous, k >= 1 segment k. Past the paper, a final resolution
 gives every hull voxel one segment: the assignment under which the segments, moved by
 their motions, best rebuild every folded frame's hull (``_resolve``). The labels also
 break ties: a voxel several masks claim goes to the segments whose motions keep it well

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from ..errors import check_choice, check_flag, check_number
@@ -19,9 +20,13 @@ class SegmentationConfig:
 
     tolerance_voxels: int = 1
     """a moved voxel centre is inside when an occupied frame-k voxel centre is within this L-inf distance (voxels):
-    the least tolerance, which the hull noise may raise (``noise_share``)"""
-    max_tolerance_voxels: int = 3
-    """the capture's tolerance grows from ``tolerance_voxels`` up to this while its hulls are noisier than it"""
+    the least tolerance, the grid's discretisation margin (``tolerance_m`` and the hull noise may raise it)"""
+    tolerance_m: float = 0.02
+    """... and at least this length (m), to the nearest whole voxel: the margin for what is physical, not the grid's,
+    the hulls' departures from rigidity and the point-fitted motions' error (2 voxels at 1 cm, 1 at 2 cm, 4 at 5 mm;
+    a capture of a much smaller object wants less); 0: the least tolerance is ``tolerance_voxels``"""
+    noise_tolerance_voxels: int = 2
+    """the capture's tolerance grows by up to this many voxels past the least while its hulls are noisier than it"""
     noise_share: float = 0.005
     """the tolerance grows while, in the median frame, the median segment with 3+ points has more than this share of
     its voxels away from other segments outside the hull under its point-fitted motion, best nudged by half a voxel
@@ -74,10 +79,15 @@ class SegmentationConfig:
         check_choice("segmentation.refine_motions", self.refine_motions, REFINE_CHOICES)
         check_flag("segmentation.resolution_fractions", self.resolution_fractions)
         check_choice("segmentation.connectivity", self.connectivity, (6, 18, 26))
-        for name in ("tolerance_voxels", "max_tolerance_voxels", "min_region_voxels", "max_new_segments",
+        for name in ("tolerance_voxels", "noise_tolerance_voxels", "min_region_voxels", "max_new_segments",
                      "resolution_iterations", "resolution_max_frames", "chunk_bytes"):
             check_number(f"segmentation.{name}", getattr(self, name), integer=True, minimum=0)
         for name in ("seed_radius_voxels", "min_core_consistency", "new_segment_volume", "new_segment_fraction",
                      "resolution_step", "resolution_smoothness", "resolution_proximity",
-                     "resolution_proximity_margin", "strict_share", "placement_distance", "noise_share"):
+                     "resolution_proximity_margin", "strict_share", "placement_distance", "noise_share", "tolerance_m"):
             check_number(f"segmentation.{name}", getattr(self, name), minimum=0)
+
+    def least_tolerance(self, voxel_size: float) -> int:
+        """The least tolerance (voxels) on a grid of ``voxel_size`` (m): ``tolerance_voxels``, or ``tolerance_m`` to the
+        nearest whole voxel where that is more."""
+        return max(self.tolerance_voxels, math.floor(self.tolerance_m / voxel_size + 0.5))

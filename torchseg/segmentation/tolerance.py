@@ -25,7 +25,8 @@ MIN_WITNESSES = 20
 
 def choose_tolerance(state, frame: int, hull: torch.Tensor, config) -> None:
     """Measure the hull noise of the newly folded ``frame`` and set the capture's tolerance from every folded
-    frame's: the least from ``tolerance_voxels`` up to ``max_tolerance_voxels`` at which the median frame's
+    frame's: the least, from the capture's least tolerance (``SegmentationConfig.least_tolerance``) up to
+    ``noise_tolerance_voxels`` past it, at which the median frame's
     median witness segment has at most ``noise_share`` of its witness voxels outside the hull.
 
     The witnesses are the voxels of the segments with 3 or more points present in the frame, moved by the
@@ -44,12 +45,13 @@ def choose_tolerance(state, frame: int, hull: torch.Tensor, config) -> None:
     When the tolerance changes, every folded frame's table changes with it (the consistency rows follow).
     """
     state.noise[frame], tables = _noise_shares(state, frame, hull, config)
-    tolerance = config.tolerance_voxels
+    least = config.least_tolerance(state.grid.voxel_size)
+    tolerance = least
     measured = [shares for shares in state.noise.values() if shares is not None]
     if measured and config.noise_share > 0:
         typical = torch.stack(measured).median(0).values  # (levels,) the median frame's share at each tolerance
         above = (typical > config.noise_share).tolist()
-        while tolerance < config.max_tolerance_voxels and above[tolerance - config.tolerance_voxels]:
+        while tolerance < least + config.noise_tolerance_voxels and above[tolerance - least]:
             tolerance += 1
     if tolerance != state.tolerance:
         state.tolerance = tolerance
@@ -63,22 +65,24 @@ def choose_tolerance(state, frame: int, hull: torch.Tensor, config) -> None:
 
 def warn_if_raised(state, config) -> None:
     """Say so (a ``TorchsegWarning``, which the run writes to its summary) when the hull noise raised the tolerance."""
-    if state.tolerance <= config.tolerance_voxels:
+    least = config.least_tolerance(state.grid.voxel_size)
+    if state.tolerance <= least:
         return
     measured = [shares for shares in state.noise.values() if shares is not None]
     share = float(torch.stack(measured).median(0).values[0])
     warnings.warn(f"segmentation: the hulls are noisier than the voxels (in the median frame {100 * share:.1f}% of "
                   f"the voxels of segments with 3+ points land outside under their point fits, at tolerance "
-                  f"{config.tolerance_voxels}): the consistency test took a tolerance of {state.tolerance} voxels "
+                  f"{least}): the consistency test took a tolerance of {state.tolerance} voxels "
                   f"(masks off by a pixel or more, or a calibration error)", TorchsegWarning, stacklevel=3)
 
 
 def _noise_shares(state, frame: int, hull: torch.Tensor, config) -> tuple[torch.Tensor | None, dict]:
     """(levels,) the median witness segment's share of witness voxels outside the hull at each tolerance from
-    ``tolerance_voxels`` to ``max_tolerance_voxels`` - 1 (past the first at most ``noise_share``, that one's:
+    the least to ``noise_tolerance_voxels`` - 1 more (past the first at most ``noise_share``, that one's:
     a bound), None without a segment of enough witnesses (or with nothing to choose); and the tables it made,
     by tolerance."""
-    lo, hi = config.tolerance_voxels, config.max_tolerance_voxels
+    lo = config.least_tolerance(state.grid.voxel_size)
+    hi = lo + config.noise_tolerance_voxels
     if lo <= 0 or hi <= lo or config.noise_share <= 0:
         return None, {}
     rows = [s for s, seg in enumerate(state.segments)

@@ -19,6 +19,7 @@ from .clustering import ClusteringConfig
 from .errors import ConfigError, check_flag, check_number, plain
 from .exports.physics import ExportConfig
 from .hull import HullConfig
+from .identity_switches import IdentitySwitchConfig
 from .kinematics import KinematicsConfig
 from .motion_check import MotionCheckConfig
 from .motion_search import MotionSearchConfig
@@ -64,6 +65,7 @@ class Config:
     """torch CPU threads of a command-line run; 0: the cores not busy (1-minute load average) when it starts"""
     hull: HullConfig = field(default_factory=HullConfig)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+    identity_switches: IdentitySwitchConfig = field(default_factory=IdentitySwitchConfig)
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
     motion: MotionSearchConfig = field(default_factory=MotionSearchConfig)
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)

@@ -1,7 +1,8 @@
 """The method end to end: ``run(scene, config) -> RunResult``, no I/O.
 
 1. visual hull of every frame (``hull``),
-2. 3-D tracks of the observation points (``triangulation``),
+2. 3-D tracks of the observation points (``triangulation``); two points' tracks exchanged in some
+   frames are swapped back (``identity_switches``),
 3. frame after frame from the reference: point clusters by rigidity (``clustering``),
    each segment's rigid motion (``motion_search``), the reference volume segmented by
    the voxels that move consistently with each segment (``segmentation``); after the
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from . import clustering, framestore, hull, kinematics, motion_check, segmentation, triangulation
+from . import clustering, framestore, hull, identity_switches, kinematics, motion_check, segmentation, triangulation
 from .clustering import PointClusters
 from .config import Config
 from .errors import SceneError, ShapeError, TorchsegWarning
@@ -93,6 +94,10 @@ def _run(scene: Scene, config: Config | None, progress: Progress | None) -> RunR
 
     with _timed(timings, "triangulation"):
         tracks = triangulation.scene_tracks(scene, config.triangulation)  # (F, N, 3)
+        # two points' tracks exchanged in some frames (a tracker's identity switch) are swapped back, with a warning
+        tracks, _ = identity_switches.repair_switches(tracks, config.identity_switches,
+                                                      config.clustering.threshold_sigmas,
+                                                      config.clustering.floor_variance)
     progress("triangulation", 1, 1)
 
     with _timed(timings, "segmentation"):

@@ -224,6 +224,8 @@ def test_config_is_checked():
         load(None, ["motion_check.spread=0"])
     with pytest.raises(ConfigError, match="motion_check.max_voxels"):
         MotionCheckConfig(max_voxels=0)
+    with pytest.raises(ConfigError, match="motion_check.undetermined_deg"):
+        MotionCheckConfig(undetermined_deg=-1)
     assert load(None, ["motion_check.enabled=false"]).motion_check.enabled is False
 
 
@@ -233,3 +235,70 @@ def test_bad_inputs_are_refused(arm):
         check_motions(result.segmentation, [result.hulls[k] for k in range(3)], result.grid, result.tracks, 0)
     with pytest.raises(ShapeError, match="reference_frame"):
         check_motions(result.segmentation, result.hulls, result.grid, result.tracks, 11)
+
+
+def test_turned_motions_keep_the_pivot_and_turn_by_the_angle():
+    g = torch.Generator().manual_seed(3)
+    S, F, A = 2, 3, 4
+    motions = RigidMotion(axis_angle_to_matrix(torch.randn(S, F, 3, generator=g, dtype=torch.float64)),
+                          torch.randn(S, F, 3, generator=g, dtype=torch.float64))
+    pivot = torch.randn(S, 3, generator=g, dtype=torch.float64)
+    axes = torch.nn.functional.normalize(torch.randn(S, A, 3, generator=g, dtype=torch.float64), dim=-1)
+    turned = motion_check._turned(motions, pivot, axes, math.radians(5))
+    assert turned.batch_shape == (S, F, 2 * A)
+    for s in range(S):  # the slow obvious way: scipy's rotation about each axis through the pivot, then the motion
+        for f in range(F):
+            for k in range(2 * A):
+                axis = (axes[s, k] if k < A else -axes[s, k - A]).numpy()
+                turn = Rotation.from_rotvec(axis * math.radians(5)).as_matrix()
+                R = motions.R[s, f].numpy() @ turn
+                t = motions.R[s, f].numpy() @ (pivot[s].numpy() - turn @ pivot[s].numpy()) + motions.t[s, f].numpy()
+                np.testing.assert_allclose(turned.R[s, f, k].numpy(), R, atol=1e-12)
+                np.testing.assert_allclose(turned.t[s, f, k].numpy(), t, atol=1e-12)
+    moved = turned.apply(pivot[:, None, None, None, :])[..., 0, :]
+    kept = motions.apply(pivot[:, None, None, :])[..., 0, :][:, :, None].expand_as(moved)
+    np.testing.assert_allclose(moved.numpy(), kept.numpy(), atol=1e-12)
+
+
+def test_points_pin_a_motion_that_the_hull_alone_does_not(arm):
+    """The arm's segments hold 4 points each: every motion is determined. Without its points a segment has only
+    the hull, whose 2 cm voxels a 5 degree turn of a 20 cm limb hardly moves, and which a turn of a capsule
+    about its own axis does not change at all: most of its frames are undetermined. The test off marks
+    nothing."""
+    _, result, _ = arm
+    seg = result.segmentation
+    F = seg.motions.batch_shape[1]
+    assert seg.undetermined.shape == seg.flagged.shape and not bool(seg.undetermined.any())
+    for s in range(len(seg.segment_ids)):
+        points = list(seg.segment_points)
+        points[s] = ()
+        bare = dataclasses.replace(seg, segment_points=tuple(points))
+        checked, _ = _check(result, bare)
+        assert int(checked.undetermined[s].sum()) >= 0.8 * (F - 1), s
+        assert not bool(checked.undetermined[:, result.scene.reference_frame].any())
+        off = dataclasses.replace(result.config.motion_check, undetermined_deg=0.0)
+        checked, _ = check_motions(bare, result.hulls, result.grid, result.tracks, result.scene.reference_frame, off)
+        assert not bool(checked.undetermined.any())
+
+
+def test_an_undetermined_motion_is_said_and_written(arm, tmp_path):
+    syn, result, _ = arm
+    seg = result.segmentation
+    points = list(seg.segment_points)
+    points[1] = ()
+    bare = dataclasses.replace(seg, segment_points=tuple(points))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        checked, _ = _check(result, bare)
+    said = [str(w.message) for w in caught if "does not tell the motion" in str(w.message)]
+    assert len(said) == 1 and f"segment {seg.segment_ids[1]}:" in said[0]
+    done = dataclasses.replace(result, segmentation=checked)
+    data = segments_json(done)
+    flags = [m["undetermined"] for m in data["segments"][1]["motion"]]
+    assert sum(flags) == int(checked.undetermined[1].sum()) and not any(m["undetermined"]
+                                                                          for m in data["segments"][0]["motion"])
+    assert summary(done)["undetermined motions"] == int(checked.undetermined.sum())
+    off = {f"output.{k}=false" for k in ("meshes", "render", "animation", "overlays", "exports")}
+    config = load(None, [f"hull.voxel_size={syn.voxel_size}", *sorted(off)])
+    page = (write_run(dataclasses.replace(done, config=config), tmp_path / "run") / "report.html").read_text()
+    assert "undetermined frames" in page and f"{int(checked.undetermined[1].sum())}: " in page

@@ -8,8 +8,10 @@ gives it: an all-False mask marked absent) and the pipeline runs on it. Printed 
 fault: the resolved mean IoU (``evaluate.score_run``) and its change against the clean run of
 the same scene in the same process, the largest motion error over segments and frames, how
 many (true segment, frame) motions are more than 5 degrees off before the motion check
-(``motion_check``) and after it, how many of those left are not flagged (the target: none),
-how many motions the check flagged, the run's warnings, and the seconds (a ratio against the
+(``motion_check``) and after it, how many of those left are neither flagged nor marked
+undetermined (the target: none), how many motions the check flagged, how many it marked
+undetermined (the evidence does not tell them from a turn of ``motion_check.undetermined_deg``),
+the run's warnings, and the seconds (a ratio against the
 clean run). The pipeline runs with the check off and the check is then applied to its result
 as ``pipeline.run`` would (same config), so that one run gives both sides. A fault the run
 refuses prints the error's one line, as the command line would with exit code 2.
@@ -154,6 +156,8 @@ def _wrong_motions(result, truth, part) -> tuple[int, int]:
         wrong += int(bad.sum())
         if seg.flagged is not None:
             bad &= ~seg.flagged[k].cpu()
+        if seg.undetermined is not None:
+            bad &= ~seg.undetermined[k].cpu()
         unflagged += int(bad.sum())
     return wrong, unflagged
 
@@ -178,16 +182,18 @@ def _run(scene, config, truth):
     acc["wrong_before"], _ = _wrong_motions(result, truth, part)
     acc["wrong"], acc["unflagged"] = _wrong_motions(checked, truth, part)
     flagged = checked.segmentation.flagged
+    undetermined = checked.segmentation.undetermined
     acc["flagged"] = int(flagged.sum()) if flagged is not None else 0
-    acc["warnings"] = len(result.warnings) + int(flagged.any(-1).sum() if flagged is not None else 0)
+    acc["undetermined"] = int(undetermined.sum()) if undetermined is not None else 0
+    acc["warnings"] = len(result.warnings) + sum(int(x.any(-1).sum()) for x in (flagged, undetermined) if x is not None)
     return acc, None, seconds
 
 
 def _counts(acc) -> str:
     """max rotation error (after the check), motions > WRONG_DEG off before and after it, of those unflagged,
-    motions flagged, warnings."""
+    motions flagged, motions undetermined, warnings."""
     return (f"{acc['max_rotation_deg']:8.2f} {acc['wrong_before']:7d} {acc['wrong']:7d} {acc['unflagged']:6d} "
-            f"{acc['flagged']:7d} {acc['warnings']:8d}")
+            f"{acc['flagged']:7d} {acc['undetermined']:5d} {acc['warnings']:8d}")
 
 
 def main() -> None:
@@ -202,7 +208,8 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, size {a.size}, seed {a.seed}; "
           f"faults hit camera {CAMERA} in frames {list(HIT_FRAMES)} (a stretch: {STRETCH.start}-{STRETCH.stop - 1})")
     header = (f"{'scene':<9} {'fault':<25} {'mean IoU':>8} {'change':>7} {'max rot':>8} "
-              f"{f'>{WRONG_DEG:g} deg':>7} {'checked':>7} {'unflag':>6} {'flagged':>7} {'warnings':>8} {'time':>6}")
+              f"{f'>{WRONG_DEG:g} deg':>7} {'checked':>7} {'unflag':>6} {'flagged':>7} {'undet':>5} {'warnings':>8} "
+              f"{'time':>6}")
     print(header)
     print("-" * len(header))
     warm = make_scene("arm", "small")  # first calls pay for imports and kernel set-up: not timed

@@ -27,6 +27,18 @@ from two on one side), either nearest unflagged frame's motion, or the original,
 by the same confidence in one batched evaluation. Flags grow until stable (a flagged frame is
 no longer a neighbour that predicts). The reference frame (identity by definition) is never
 flagged. Every flagged frame is said in a ``TorchsegWarning``, one per segment.
+
+**Undetermined** motions (``undetermined_deg``): a motion can be as well supported as its
+neighbours and still not pinned down, when the evidence does not change if it turns: a
+near-cylinder turned about its own axis, a small plate held by one point. Every kept motion is
+turned by ``undetermined_deg`` about the segment's principal axes (through its points), both
+ways; where the best of these turns is worse by less than one robust standard deviation of the
+segment's own evidence (its spread over the frames, without the floors above), the motion is
+marked ``undetermined``: its rotation is known no better than that. Nothing is replaced (there
+is nothing better supported), and one warning per segment lists those frames. Measured at 1 cm:
+every frame of ``arm_hand``'s hand (a 3 cm plate with one point, 6.4° off at worst), 24 of the
+humanoid's 110 motions (the forearms about their axes, the one 5.8° off among them), none on
+``arm`` and ``chain``.
 """
 
 from __future__ import annotations
@@ -48,6 +60,8 @@ from .triangulation import Tracks
 #: and the two nearest unflagged frames' own motions.
 ORIGINAL, INTERPOLATED, FROM_LEFT, FROM_RIGHT, LEFT, RIGHT = range(6)
 PREDICTIONS = (INTERPOLATED, FROM_LEFT, FROM_RIGHT)
+#: the least spread (m) of the points' median distance the determinacy test assumes (noise-free clicks have none)
+POINT_FLOOR_M = 1e-5
 #: 1.4826 MAD is the standard deviation of a normal distribution
 MAD_TO_SIGMA = 1.4826
 
@@ -66,6 +80,9 @@ class MotionCheckConfig:
     replace: bool = True
     """a flagged motion is replaced by the best supported of the interpolation between the nearest unflagged frames,
     their own motions and the original (false: flagged only)"""
+    undetermined_deg: float = 5.0
+    """a motion whose evidence tells it from one turned this many degrees (about the segment's principal axes,
+    through its points) by less than one robust standard deviation is marked undetermined (0: not tested)"""
     max_voxels: int = 4096
     """the volume evidence samples at most this many of a segment's own reference voxels (evenly)"""
     chunk_bytes: int = 256 * 2**20
@@ -76,6 +93,7 @@ class MotionCheckConfig:
             check_flag(f"motion_check.{name}", getattr(self, name))
         check_number("motion_check.threshold", self.threshold, minimum=0, maximum=1)
         check_number("motion_check.spread", self.spread, above=0)
+        check_number("motion_check.undetermined_deg", self.undetermined_deg, minimum=0, maximum=90)
         check_number("motion_check.max_voxels", self.max_voxels, integer=True, minimum=1)
         check_number("motion_check.chunk_bytes", self.chunk_bytes, integer=True, minimum=1)
 
@@ -119,7 +137,8 @@ def check_motions(seg: Segmentation, hulls, grid: VoxelGrid, tracks: Tracks, ref
     dev = seg.resolved.device
     if S == 0 or F == 0:
         empty = torch.zeros(S, F, device=dev)
-        return (dataclasses.replace(seg, motion_confidence=empty + 1, flagged=empty.bool(), replaced=empty.bool()),
+        return (dataclasses.replace(seg, motion_confidence=empty + 1, flagged=empty.bool(), replaced=empty.bool(),
+                                    undetermined=empty.bool()),
                 Evidence(empty, empty, empty, empty + 1))
     motions = seg.motions.to(dev, torch.float64)
     own, own_mask = _own_voxels(seg, grid, config.max_voxels)  # (S, V, 3), (S, V)
@@ -167,9 +186,13 @@ def check_motions(seg: Segmentation, hulls, grid: VoxelGrid, tracks: Tracks, ref
     kept = (1 - share.gather(-1, chosen[..., None])[..., 0]).to(seg.scores)
     scores = torch.where(replaced.to(seg.scores.device), kept.to(seg.scores.device), seg.scores)
     _warn(seg, flagged, replaced, original)
+    undetermined = torch.zeros_like(flagged)
+    if config.undetermined_deg > 0:
+        undetermined = _undetermined(ctx, final, math.radians(config.undetermined_deg)) & not_ref
+        _warn_undetermined(seg, undetermined, config.undetermined_deg)
     out = dataclasses.replace(seg, motions=final.to(seg.motions.device, seg.motions.dtype), scores=scores,
                               motion_confidence=conf.gather(-1, chosen[..., None])[..., 0].clamp(0, 1).float(),
-                              flagged=flagged, replaced=replaced)
+                              flagged=flagged, replaced=replaced, undetermined=undetermined)
     zv, zp, zt = (z[..., ORIGINAL].float() for z in zs)
     return out, Evidence(zv, zp, zt, original.float())
 
@@ -306,6 +329,64 @@ def _steps(motions: RigidMotion, centre: torch.Tensor) -> tuple[torch.Tensor, to
     return rot, trans
 
 
+# determinacy ----------------------------------------------------------------------------
+
+def _undetermined(ctx: _Context, motions: RigidMotion, angle: float) -> torch.Tensor:
+    """(S, F) bool: motions the evidence does not tell from the same motion turned by ``angle`` (rad).
+
+    Each motion is turned about the segment's pivot (the mean of its points at the reference; its voxels'
+    centroid without points) about each principal axis of its own voxels, both ways, and for a segment of two
+    points about the line through them (a turn the two points cannot see): (S, F, 8) perturbations, evaluated
+    in one batch as the check's own candidates. Each piece of evidence is scaled by the segment's own spread
+    over its frames (1.4826 MAD of the motions' share of voxels out of the hull, and of the points' median
+    distance), without the check's floors of one voxel: those say what a voxel of error costs, this asks
+    whether the data, at its own noise, sees the turn. Floors: one voxel of the segment (of the share) and
+    the points' median 3-D uncertainty (of the distance). A motion is undetermined when its best perturbation
+    is worse by less than one of those standard deviations in both (their hypot)."""
+    S, F = motions.batch_shape
+    ref = ctx.reference_frame
+    seen_ref = ctx.pts_mask[:, ref]  # (S, P) the segment's points seen at the reference
+    count = seen_ref.sum(-1)
+    pivot = torch.where((count > 0)[:, None], _masked_mean(ctx.ref_pts, seen_ref), ctx.centre)  # (S, 3)
+    turned = _turned(motions, pivot, _turn_axes(ctx, seen_ref, count), angle)  # (S, F, K)
+    cand = RigidMotion(torch.cat([motions.R[:, :, None], turned.R], 2), torch.cat([motions.t[:, :, None], turned.t], 2))
+    share, dist = ctx.evaluate(cand)  # (S, F, 1 + K)
+    not_ref = torch.ones(F, dtype=torch.bool, device=share.device)
+    not_ref[ref] = False
+    voxel = 1 / ctx.own_mask.sum(-1).clamp_min(1).to(share.dtype)  # one voxel of the segment
+    _, vol_scale = _robust(share[..., 0], not_ref, voxel)
+    _, pts_scale = _robust(dist[..., 0], not_ref, torch.full_like(voxel, POINT_FLOOR_M))
+    dv = ((share[..., 1:] - share[..., :1]) / vol_scale[:, None, None]).nan_to_num(0.0)
+    dp = ((dist[..., 1:] - dist[..., :1]) / pts_scale[:, None, None]).nan_to_num(0.0)
+    gap = torch.hypot(dv.clamp_min(0), dp.clamp_min(0)).amin(-1)  # (S, F) the least telling turn
+    return gap < 1
+
+
+def _turned(motions: RigidMotion, pivot: torch.Tensor, axes: torch.Tensor, angle: float) -> RigidMotion:
+    """(S, F, 2A): each motion (S, F) preceded by a turn of ``angle`` (rad) about each axis (S, A, 3) unit,
+    both ways, through the segment's pivot (S, 3) in the reference: the pivot goes where the motion takes it."""
+    turns = axis_angle_to_matrix(torch.cat([axes, -axes], 1) * angle)  # (S, K, 3, 3)
+    R = motions.R[:, :, None] @ turns[:, None]  # (S, F, K, 3, 3)
+    p = pivot[:, None, None, :, None]
+    t = (motions.R[:, :, None] @ (p - turns[:, None] @ p))[..., 0] + motions.t[:, :, None]
+    return RigidMotion(R, t)
+
+
+def _turn_axes(ctx: _Context, seen_ref: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+    """(S, 4, 3) unit axes to turn each segment about: the principal axes of its own voxels, and the line
+    through its points when it has two (else the first principal axis again)."""
+    X = torch.where(ctx.own_mask[..., None], ctx.own - ctx.centre[:, None], 0.0)  # (S, V, 3)
+    axes = torch.linalg.eigh(X.transpose(1, 2) @ X).eigenvectors.transpose(1, 2)  # (S, 3, 3) rows
+    order = torch.argsort((~seen_ref).to(torch.int8), dim=1, stable=True)  # seen points first
+    a = ctx.ref_pts.gather(1, order[:, :1, None].expand(-1, 1, 3))[:, 0]
+    b = ctx.ref_pts.gather(1, order[:, 1:2, None].expand(-1, 1, 3))[:, 0] if ctx.ref_pts.shape[1] > 1 else a
+    line = b - a
+    norm = line.norm(dim=-1, keepdim=True)
+    two = (count == 2)[:, None] & (norm > 0)
+    extra = torch.where(two, line / norm.clamp_min(1e-12), axes[:, 0])
+    return torch.cat([axes, extra[:, None]], 1)
+
+
 # candidates -----------------------------------------------------------------------------
 
 def _candidates(motions: RigidMotion, centre: torch.Tensor, usable: torch.Tensor, ref: int):
@@ -415,6 +496,15 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean of x (S, V, D) over mask (S, V), (S, D); 0 where the mask is empty."""
     w = mask.to(x.dtype)[..., None]
     return (x * w).sum(1) / w.sum(1).clamp_min(1)
+
+
+def _warn_undetermined(seg: Segmentation, undetermined: torch.Tensor, degrees: float) -> None:
+    for s, sid in enumerate(seg.segment_ids):  # S ~ 10 segments
+        frames = undetermined[s].nonzero()[:, 0].tolist()
+        if frames:
+            warnings.warn(f"segment {sid}: the evidence does not tell the motion of {len(frames)} frame(s) from one "
+                          f"turned {degrees:g} degrees (a near-symmetric shape, or too few points): "
+                          f"{', '.join(map(str, frames))}", TorchsegWarning, stacklevel=3)
 
 
 def _warn(seg: Segmentation, flagged: torch.Tensor, replaced: torch.Tensor, confidence: torch.Tensor) -> None:

@@ -225,6 +225,7 @@ def _print_summary(numbers: dict, result, accuracy, out: Path, seconds: float) -
         where = "; ".join(f"segment {sid}: frames {frames}" for sid, frames in flagged.items())
         lines.append(f"  motion check: {numbers['flagged motions']} motions flagged, {numbers['replaced motions']} "
                      f"replaced" + (f" ({where})" if where else "")
+                     + f", {numbers['undetermined motions']} undetermined"
                      + f"; lowest confidence {float(seg.motion_confidence.min()):.2f}")
     for j in kin.joints:
         lines.append(f"  joint {j.parent}->{j.child}: {j.type:<12} centre "

@@ -58,6 +58,7 @@ def write_report(
     flagged: torch.Tensor | None = None,
     replaced: torch.Tensor | None = None,
     frame_numbers: Sequence[int] | None = None,
+    undetermined: torch.Tensor | None = None,
 ) -> Path:
     """Write the run's report.html at ``path`` (one self-contained page); returns ``path``.
 
@@ -72,13 +73,15 @@ def write_report(
     faults the run met and worked around (``RunResult.warnings``), listed under the summary;
     confidence (S, F) in [0, 1], flagged (S, F) bool and replaced (S, F) bool: the motion check's
     verdict on every motion (``motion_check``), plotted per frame with the flagged frames listed;
-    frame_numbers (F,): the capture's number of each frame (default 0..F-1).
+    frame_numbers (F,): the capture's number of each frame (default 0..F-1); undetermined (S, F) bool:
+    the motions the evidence does not tell from a turn of a few degrees, counted per segment.
     """
     config = config or ReportConfig()
     ids = [int(v) for v in (segment_ids.tolist() if isinstance(segment_ids, torch.Tensor) else segment_ids)]
     check_shape("motions", motions.t, (len(ids), None, 3))
     F = motions.t.shape[1]
-    for name, value in (("confidence", confidence), ("flagged", flagged), ("replaced", replaced)):
+    for name, value in (("confidence", confidence), ("flagged", flagged), ("replaced", replaced),
+                        ("undetermined", undetermined)):
         if value is not None:
             check_shape(name, value, (len(ids), F))
     if centroids is not None:
@@ -102,7 +105,7 @@ def write_report(
                  "Rigid motion of each segment from the reference frame to every frame: rotation angle, "
                  "and the distance moved by " + ("the segment's centroid." if centroids is not None
                                                   else "the world origin under the segment's motion.")),
-        _confidence_section(confidence, flagged, replaced, ids, names, frame_numbers, w, h),
+        _confidence_section(confidence, flagged, replaced, ids, names, frame_numbers, w, h, undetermined),
         _joints_section(joints, names),
         _section("Time per stage", _timings_table(timings)),
     ]
@@ -358,7 +361,7 @@ def _motion_plots(motions: RigidMotion, ids, names, centroids, w, h) -> str:
         width=w, height=h, x_ticks=ticks) + "</div>"
 
 
-def _confidence_section(confidence, flagged, replaced, ids, names, frame_numbers, w, h) -> str:
+def _confidence_section(confidence, flagged, replaced, ids, names, frame_numbers, w, h, undetermined=None) -> str:
     if confidence is None or not ids:
         return ""
     F = confidence.shape[1]
@@ -381,11 +384,19 @@ def _confidence_section(confidence, flagged, replaced, ids, names, frame_numbers
                  + "".join(rows) + "</table>")
     else:
         table = '<p class="empty">No motion was flagged.</p>'
+    if undetermined is not None and bool(undetermined.any()):
+        counts = [(v, undetermined[s].nonzero()[:, 0].tolist()) for s, v in enumerate(ids)]
+        table += ('<table class="numbers"><tr><th>segment</th><th>undetermined frames</th></tr>'
+                  + "".join(f"<tr><td>{_swatch(v)}{_e(_segment_name(v, names))}</td>"
+                            f"<td>{len(fs)}: {', '.join(str(number[f]) for f in fs)}</td></tr>"
+                            for v, fs in counts if fs) + "</table>")
     return _section("Motion confidence", plot + table,
                     "How well the hulls, the tracked points and the neighbouring frames support each segment's "
                     "motion in each frame (1: as well as the segment's other frames). A flagged motion is replaced "
                     "by the best supported of the interpolation between its unflagged neighbours, their motions and "
-                    "the original; the confidence shown is the one of the motion kept.")
+                    "the original; the confidence shown is the one of the motion kept. An undetermined motion is "
+                    "one the evidence does not tell from the same motion turned a few degrees "
+                    "(motion_check.undetermined_deg): its rotation is known no better than that.")
 
 
 def _joints_section(joints, names) -> str:

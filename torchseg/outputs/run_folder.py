@@ -75,8 +75,11 @@ def _checked(seg, s: int, f: int) -> dict:
     """The motion check's verdict on segment s's motion in frame f (none when the check was off)."""
     if seg.motion_confidence is None:
         return {}
-    return {"confidence": round(float(seg.motion_confidence[s, f]), 4), "flagged": bool(seg.flagged[s, f]),
-            "replaced": bool(seg.replaced[s, f])}
+    out = {"confidence": round(float(seg.motion_confidence[s, f]), 4), "flagged": bool(seg.flagged[s, f]),
+           "replaced": bool(seg.replaced[s, f])}
+    if seg.undetermined is not None:
+        out["undetermined"] = bool(seg.undetermined[s, f])
+    return out
 
 
 def flagged_frames(result) -> dict[int, list[int]]:
@@ -167,7 +170,8 @@ def _write_all(result, root: Path, accuracy, progress) -> None:
                      segment_ids=seg.segment_ids, timings=result.timings, images=images, joints=joints,
                      accuracy=table, names=names, centroids=result.kinematics.centroids.float(),
                      warnings=result.warnings, confidence=seg.motion_confidence, flagged=seg.flagged,
-                     replaced=seg.replaced, frame_numbers=_frame_numbers(result.scene))
+                     replaced=seg.replaced, undetermined=seg.undetermined,
+                     frame_numbers=_frame_numbers(result.scene))
         progress("report")
 
 
@@ -184,6 +188,7 @@ def summary(result) -> dict:
         "warnings": len(result.warnings),
         "flagged motions": "not checked" if seg.flagged is None else int(seg.flagged.sum()),
         "replaced motions": "not checked" if seg.replaced is None else int(seg.replaced.sum()),
+        "undetermined motions": "not checked" if seg.undetermined is None else int(seg.undetermined.sum()),
     }
 
 

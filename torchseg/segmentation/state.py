@@ -112,6 +112,9 @@ class Segmentation:
     """(S, F) bool: motions the evidence could not support (``motion_check``); None: not checked"""
     replaced: torch.Tensor | None = None
     """(S, F) bool: flagged motions replaced by a better supported estimate (``motion_check``)"""
+    undetermined: torch.Tensor | None = None
+    """(S, F) bool: motions the evidence does not tell from the same motion turned a few degrees
+    (``motion_check.undetermined_deg``); None: not checked"""
 
     @property
     def ambiguous_voxels(self) -> int:

@@ -340,9 +340,10 @@ def _undetermined(ctx: _Context, motions: RigidMotion, angle: float) -> torch.Te
     in one batch as the check's own candidates. Each piece of evidence is scaled by the segment's own spread
     over its frames (1.4826 MAD of the motions' share of voxels out of the hull, and of the points' median
     distance), without the check's floors of one voxel: those say what a voxel of error costs, this asks
-    whether the data, at its own noise, sees the turn. Floors: one voxel of the segment (of the share) and
-    the points' median 3-D uncertainty (of the distance). A motion is undetermined when its best perturbation
-    is worse by less than one of those standard deviations in both (their hypot)."""
+    whether the data, at its own noise, sees the turn. Floors, against a spread of zero only: one voxel of
+    the segment (of the share) and ``POINT_FLOOR_M`` (of the distance; noise-free clicks). A motion is
+    undetermined when its best perturbation is worse by less than one of those standard deviations in both
+    (their hypot)."""
     S, F = motions.batch_shape
     ref = ctx.reference_frame
     seen_ref = ctx.pts_mask[:, ref]  # (S, P) the segment's points seen at the reference

@@ -242,21 +242,22 @@ def test_turned_motions_keep_the_pivot_and_turn_by_the_angle():
     S, F, A = 2, 3, 4
     motions = RigidMotion(axis_angle_to_matrix(torch.randn(S, F, 3, generator=g, dtype=torch.float64)),
                           torch.randn(S, F, 3, generator=g, dtype=torch.float64))
-    pivot = torch.randn(S, 3, generator=g, dtype=torch.float64)
-    axes = torch.nn.functional.normalize(torch.randn(S, A, 3, generator=g, dtype=torch.float64), dim=-1)
+    pivot = torch.randn(S, F, 3, generator=g, dtype=torch.float64)
+    axes = torch.nn.functional.normalize(torch.randn(S, F, A, 3, generator=g, dtype=torch.float64), dim=-1)
     turned = motion_check._turned(motions, pivot, axes, math.radians(5))
     assert turned.batch_shape == (S, F, 2 * A)
     for s in range(S):  # the slow obvious way: scipy's rotation about each axis through the pivot, then the motion
         for f in range(F):
             for k in range(2 * A):
-                axis = (axes[s, k] if k < A else -axes[s, k - A]).numpy()
+                axis = (axes[s, f, k] if k < A else -axes[s, f, k - A]).numpy()
                 turn = Rotation.from_rotvec(axis * math.radians(5)).as_matrix()
                 R = motions.R[s, f].numpy() @ turn
-                t = motions.R[s, f].numpy() @ (pivot[s].numpy() - turn @ pivot[s].numpy()) + motions.t[s, f].numpy()
+                p = pivot[s, f].numpy()
+                t = motions.R[s, f].numpy() @ (p - turn @ p) + motions.t[s, f].numpy()
                 np.testing.assert_allclose(turned.R[s, f, k].numpy(), R, atol=1e-12)
                 np.testing.assert_allclose(turned.t[s, f, k].numpy(), t, atol=1e-12)
-    moved = turned.apply(pivot[:, None, None, None, :])[..., 0, :]
-    kept = motions.apply(pivot[:, None, None, :])[..., 0, :][:, :, None].expand_as(moved)
+    moved = turned.apply(pivot[:, :, None, None, :])[..., 0, :]  # (S, F, K, 3)
+    kept = motions.apply(pivot[:, :, None, :])[..., 0, :][:, :, None].expand_as(moved)
     np.testing.assert_allclose(moved.numpy(), kept.numpy(), atol=1e-12)
 
 

@@ -22,6 +22,7 @@ import json
 import math
 import multiprocessing
 import time
+import warnings
 
 import torch
 
@@ -45,7 +46,9 @@ def score_scene(job: tuple[int, str, list[str]]) -> dict:
     config = load(None, [f"hull.voxel_size={syn.voxel_size}", *overrides])
     t0 = time.perf_counter()
     try:
-        result = pipeline.run(syn.scene, config)
+        with warnings.catch_warnings():  # they are in result.warnings, counted below
+            warnings.simplefilter("ignore")
+            result = pipeline.run(syn.scene, config)
     except Exception as e:  # a failure is a result of the benchmark, not its end
         return {"seed": seed, "error": f"{type(e).__name__}: {e}"}
     seconds = time.perf_counter() - t0
@@ -69,8 +72,14 @@ def score_scene(job: tuple[int, str, list[str]]) -> dict:
         "iou_per_segment": {r["name"]: r["iou"] for r in acc["segments"]},
         "rot": rot[:, keep].flatten().tolist(), "trans": trans[:, keep].flatten().tolist(),
         "ari": acc["cluster_ari"], "joint_mm": found, "joints_missing": len(joints) - len(found),
-        "seconds": seconds, "naive_iou": naive_iou,
+        "seconds": seconds, "naive_iou": naive_iou, "warnings": len(result.warnings),
+        "flagged": _count(result.segmentation.flagged), "undetermined": _count(result.segmentation.undetermined),
     }
+
+
+def _count(mask) -> int | None:
+    """How many motions a motion-check mask (S, F) marks; None when the check was off."""
+    return None if mask is None else int(mask.sum())
 
 
 def make_family(seed: int) -> str:

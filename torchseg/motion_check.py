@@ -31,14 +31,14 @@ flagged. Every flagged frame is said in a ``TorchsegWarning``, one per segment.
 **Undetermined** motions (``undetermined_deg``): a motion can be as well supported as its
 neighbours and still not pinned down, when the evidence does not change if it turns: a
 near-cylinder turned about its own axis, a small plate held by one point. Every kept motion is
-turned by ``undetermined_deg`` about the segment's principal axes (through its points), both
-ways; where the best of these turns is worse by less than one robust standard deviation of the
-segment's own evidence (its spread over the frames, without the floors above), the motion is
-marked ``undetermined``: its rotation is known no better than that. Nothing is replaced (there
-is nothing better supported), and one warning per segment lists those frames. Measured at 1 cm:
-every frame of ``arm_hand``'s hand (a 3 cm plate with one point, 6.4° off at worst), 24 of the
-humanoid's 110 motions (the forearms about their axes, the one 5.8° off among them), none on
-``arm`` and ``chain``.
+turned by ``undetermined_deg`` about the segment's principal axes through its points seen in that
+frame (and about the line through them where two are seen), both ways; where the best of these
+turns is worse by less than one robust standard deviation of the segment's own evidence (its
+spread over the frames, without the floors above), the motion is marked ``undetermined``: its
+rotation is known no better than that. Nothing is replaced (there is nothing better supported),
+and one warning per segment lists those frames. Measured at 1 cm: every frame of ``arm_hand``'s
+hand (a 3 cm plate with one point, 6.4° off at worst), 25 of the humanoid's 110 motions (the
+forearms about their axes, the one 5.8° off among them), none on ``arm`` and ``chain``.
 """
 
 from __future__ import annotations
@@ -334,22 +334,24 @@ def _steps(motions: RigidMotion, centre: torch.Tensor) -> tuple[torch.Tensor, to
 def _undetermined(ctx: _Context, motions: RigidMotion, angle: float) -> torch.Tensor:
     """(S, F) bool: motions the evidence does not tell from the same motion turned by ``angle`` (rad).
 
-    Each motion is turned about the segment's pivot (the mean of its points at the reference; its voxels'
-    centroid without points) about each principal axis of its own voxels, both ways, and for a segment of two
-    points about the line through them (a turn the two points cannot see): (S, F, 8) perturbations, evaluated
-    in one batch as the check's own candidates. Each piece of evidence is scaled by the segment's own spread
-    over its frames (1.4826 MAD of the motions' share of voxels out of the hull, and of the points' median
-    distance), without the check's floors of one voxel: those say what a voxel of error costs, this asks
-    whether the data, at its own noise, sees the turn. Floors, against a spread of zero only: one voxel of
-    the segment (of the share) and ``POINT_FLOOR_M`` (of the distance; noise-free clicks). A motion is
-    undetermined when its best perturbation is worse by less than one of those standard deviations in both
-    (their hypot)."""
+    Each motion is turned about the segment's pivot in that frame (the mean of the reference positions of
+    its points seen there; its voxels' centroid without any), about each principal axis of its own voxels,
+    both ways, and, where two of its points are seen, about the line through them (a turn the two points
+    cannot see): (S, F, 8) perturbations, evaluated in one batch as the check's own candidates. Each piece
+    of evidence is scaled by the segment's own spread over its frames (1.4826 MAD of the motions' share of
+    voxels out of the hull, and of the points' median distance), without the check's floors of one voxel:
+    those say what a voxel of error costs, this asks whether the data, at its own noise, sees the turn.
+    Floors, against a spread of zero only: one voxel of the segment (of the share) and ``POINT_FLOOR_M`` (of
+    the distance; noise-free clicks). A motion is undetermined when its best perturbation is worse by less
+    than one of those standard deviations in both (their hypot)."""
     S, F = motions.batch_shape
     ref = ctx.reference_frame
-    seen_ref = ctx.pts_mask[:, ref]  # (S, P) the segment's points seen at the reference
-    count = seen_ref.sum(-1)
-    pivot = torch.where((count > 0)[:, None], _masked_mean(ctx.ref_pts, seen_ref), ctx.centre)  # (S, 3)
-    turned = _turned(motions, pivot, _turn_axes(ctx, seen_ref, count), angle)  # (S, F, K)
+    seen = ctx.pts_mask  # (S, F, P): seen in the frame and at the reference
+    count = seen.sum(-1)  # (S, F)
+    ref_pts = ctx.ref_pts[:, None].expand(-1, F, -1, -1)  # (S, F, P, 3)
+    mean = (ref_pts * seen[..., None]).sum(2) / count.clamp_min(1)[..., None]
+    pivot = torch.where((count > 0)[..., None], mean, ctx.centre[:, None])  # (S, F, 3)
+    turned = _turned(motions, pivot, _turn_axes(ctx, ref_pts, seen, count), angle)  # (S, F, K)
     cand = RigidMotion(torch.cat([motions.R[:, :, None], turned.R], 2), torch.cat([motions.t[:, :, None], turned.t], 2))
     share, dist = ctx.evaluate(cand)  # (S, F, 1 + K)
     not_ref = torch.ones(F, dtype=torch.bool, device=share.device)
@@ -364,28 +366,29 @@ def _undetermined(ctx: _Context, motions: RigidMotion, angle: float) -> torch.Te
 
 
 def _turned(motions: RigidMotion, pivot: torch.Tensor, axes: torch.Tensor, angle: float) -> RigidMotion:
-    """(S, F, 2A): each motion (S, F) preceded by a turn of ``angle`` (rad) about each axis (S, A, 3) unit,
-    both ways, through the segment's pivot (S, 3) in the reference: the pivot goes where the motion takes it."""
-    turns = axis_angle_to_matrix(torch.cat([axes, -axes], 1) * angle)  # (S, K, 3, 3)
-    R = motions.R[:, :, None] @ turns[:, None]  # (S, F, K, 3, 3)
-    p = pivot[:, None, None, :, None]
-    t = (motions.R[:, :, None] @ (p - turns[:, None] @ p))[..., 0] + motions.t[:, :, None]
+    """(S, F, 2A): each motion (S, F) preceded by a turn of ``angle`` (rad) about each axis (S, F, A, 3) unit,
+    both ways, through the pivot (S, F, 3) in the reference: the pivot goes where the motion takes it."""
+    turns = axis_angle_to_matrix(torch.cat([axes, -axes], 2) * angle)  # (S, F, K, 3, 3)
+    R = motions.R[:, :, None] @ turns
+    p = pivot[:, :, None, :, None]
+    t = (motions.R[:, :, None] @ (p - turns @ p))[..., 0] + motions.t[:, :, None]
     return RigidMotion(R, t)
 
 
-def _turn_axes(ctx: _Context, seen_ref: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
-    """(S, 4, 3) unit axes to turn each segment about: the principal axes of its own voxels, and the line
-    through its points when it has two (else the first principal axis again)."""
+def _turn_axes(ctx: _Context, ref_pts: torch.Tensor, seen: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+    """(S, F, 4, 3) unit axes to turn each segment about in each frame: the principal axes of its own voxels,
+    and the line through its points where two are seen (else the first principal axis again)."""
     X = torch.where(ctx.own_mask[..., None], ctx.own - ctx.centre[:, None], 0.0)  # (S, V, 3)
     axes = torch.linalg.eigh(X.transpose(1, 2) @ X).eigenvectors.transpose(1, 2)  # (S, 3, 3) rows
-    order = torch.argsort((~seen_ref).to(torch.int8), dim=1, stable=True)  # seen points first
-    a = ctx.ref_pts.gather(1, order[:, :1, None].expand(-1, 1, 3))[:, 0]
-    b = ctx.ref_pts.gather(1, order[:, 1:2, None].expand(-1, 1, 3))[:, 0] if ctx.ref_pts.shape[1] > 1 else a
-    line = b - a
+    axes = axes[:, None].expand(-1, count.shape[1], -1, -1)  # (S, F, 3, 3)
+    order = torch.argsort((~seen).to(torch.int8), dim=-1, stable=True)  # (S, F, P) seen points first
+    first = ref_pts.gather(2, order[..., :1, None].expand(-1, -1, 1, 3))[:, :, 0]
+    second = ref_pts.gather(2, order[..., 1:2, None].expand(-1, -1, 1, 3))[:, :, 0] if ref_pts.shape[2] > 1 else first
+    line = second - first
     norm = line.norm(dim=-1, keepdim=True)
-    two = (count == 2)[:, None] & (norm > 0)
-    extra = torch.where(two, line / norm.clamp_min(1e-12), axes[:, 0])
-    return torch.cat([axes, extra[:, None]], 1)
+    two = (count == 2)[..., None] & (norm > 0)
+    extra = torch.where(two, line / norm.clamp_min(1e-12), axes[:, :, 0])
+    return torch.cat([axes, extra[:, :, None]], 2)
 
 
 # candidates -----------------------------------------------------------------------------

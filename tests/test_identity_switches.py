@@ -69,8 +69,8 @@ def test_clean_tracks_have_no_switch(family):
 
 def test_injected_switches_are_found_and_swapped_back(family):
     """Two points of different segments exchanged for 1 to F/3 frames: every switch reported was injected (no
-    frame, no pair that was not), and most are found (measured 165 of 172 on seeds 0-39). A switch the repair
-    finds is undone exactly: the tracks are the clean ones again."""
+    frame, no pair that was not), and most are found (measured 165 of 173 in every frame on seeds 0-39). A
+    switch the repair finds is undone exactly: the tracks are the clean ones again."""
     injected = found_frames = 0
     for seed, tracks, seg in family:
         F, N = tracks.present.shape

@@ -32,9 +32,10 @@ pair. Not found: a switch of a point that has no partner (a one-point segment wh
 neighbours all move against it), or in a frame where the two segments sit in the pose they
 have most of the time. A switch in some views only is a wrong click to the triangulation,
 which drops those views. Measured on 40 procedural scenes: no switch on clean tracks at
-either size; of 170 injected switches (two points of different segments, 1 to F/3 frames)
-165 found in every frame, none wrongly. Cost: (F, N, N) pair distances plus (T, N, N, N)
-for the T frames with two or more broken points, chunked to ``chunk_bytes``: milliseconds.
+either size; of 173 injected switches (two points of different segments, 1 to F/3 frames)
+165 found in every frame, 3 in part of them, 5 not at all, none wrongly. Cost: (F, N, N) pair
+distances plus (T, N, N, N) for the T frames with two or more broken points, chunked to
+``chunk_bytes``: milliseconds.
 """
 
 from __future__ import annotations

@@ -18,13 +18,13 @@ CC = ClusteringConfig()
 
 
 def _find(tracks, config=None):
-    return ids.find_switches(tracks, config, CC.threshold_sigmas, CC.floor_variance)
+    return ids.find_switches(tracks, config, CC)
 
 
 def _repair(tracks, config=None):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        fixed, found = ids.repair_switches(tracks, config, CC.threshold_sigmas, CC.floor_variance)
+        fixed, found = ids.repair_switches(tracks, config, CC)
     return fixed, found, [str(w.message) for w in caught if issubclass(w.category, TorchsegWarning)]
 
 

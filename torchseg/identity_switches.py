@@ -46,6 +46,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .clustering import ClusteringConfig
+from .clustering.evidence import _Series
 from .errors import TorchsegWarning, check_flag, check_number
 from .triangulation import Tracks
 
@@ -79,19 +81,20 @@ class Switch:
     frames: tuple[int, ...]
 
 
-def find_switches(tracks: Tracks, config: IdentitySwitchConfig | None = None, sigmas: float = 4.0,
-                  floor_var: float = 0.0) -> torch.Tensor:
+def find_switches(tracks: Tracks, config: IdentitySwitchConfig | None = None,
+                  clustering: ClusteringConfig | None = None) -> torch.Tensor:
     """The switched frames (F, N) long: the index of the point each point's track exchanged with in frame t, -1
-    where none. Symmetric: ``s[t, s[t, p]] == p`` wherever ``s[t, p] >= 0``. ``sigmas`` and ``floor_var`` are
-    the clustering's (``ClusteringConfig.threshold_sigmas``, ``.floor_variance``)."""
+    where none. Symmetric: ``s[t, s[t, p]] == p`` wherever ``s[t, p] >= 0``. The pair test is the
+    clustering's (its ``threshold_sigmas`` and ``floor_variance``)."""
     config = config or IdentitySwitchConfig()
+    clustering = clustering or ClusteringConfig()
+    sigmas = clustering.threshold_sigmas
     F, N = tracks.present.shape
     none = torch.full((F, N), -1, dtype=torch.long, device=tracks.device)
     if F < config.min_common_frames or N < 3:
         return none
-    X = torch.where(tracks.present[..., None], tracks.points, 0.0)
-    cov = torch.where(tracks.present[..., None, None], tracks.covariances(), 0.0)
-    D, V, both = _pairs(X, cov, tracks.present, floor_var)  # (F, N, N)
+    idx = torch.arange(N, device=tracks.device)
+    D, V, both = _Series.of(tracks, range(F), clustering).pairs(slice(None), idx[:, None], idx[None, :])  # (F, N, N)
     nan = torch.full_like(D, float("nan"))
     med = torch.nanmedian(torch.where(both, D, nan), 0).values  # (N, N)
     med_var = torch.nanmedian(torch.where(both, V, nan), 0).values
@@ -115,14 +118,14 @@ def find_switches(tracks: Tracks, config: IdentitySwitchConfig | None = None, si
     return out
 
 
-def repair_switches(tracks: Tracks, config: IdentitySwitchConfig | None = None, sigmas: float = 4.0,
-                    floor_var: float = 0.0) -> tuple[Tracks, list[Switch]]:
+def repair_switches(tracks: Tracks, config: IdentitySwitchConfig | None = None,
+                    clustering: ClusteringConfig | None = None) -> tuple[Tracks, list[Switch]]:
     """``tracks`` with every switch ``find_switches`` finds swapped back, and the switches (one per pair of
     points, with its frames); one ``TorchsegWarning`` per switch."""
     config = config or IdentitySwitchConfig()
     if not config.enabled:
         return tracks, []
-    other = find_switches(tracks, config, sigmas, floor_var)
+    other = find_switches(tracks, config, clustering)
     if not bool((other >= 0).any()):
         return tracks, []
     N = other.shape[1]
@@ -139,17 +142,6 @@ def repair_switches(tracks: Tracks, config: IdentitySwitchConfig | None = None, 
                       f"({', '.join(map(str, frames))}), each rigid with the other's segment there (a tracker "
                       "identity switch): swapped back", TorchsegWarning, stacklevel=2)
     return fixed, found
-
-
-def _pairs(X, cov, present, floor_var):
-    """Distances, variances and joint presence (F, N, N) of every pair of points."""
-    diff = X[:, :, None] - X[:, None, :]
-    d = diff.norm(dim=-1)
-    u = diff / d.clamp_min(torch.finfo(d.dtype).tiny)[..., None]
-    var = torch.einsum("fija,fijab,fijb->fij", u, cov[:, :, None] + cov[:, None, :], u) + floor_var
-    N = X.shape[1]
-    off = ~torch.eye(N, dtype=torch.bool, device=X.device)
-    return d, var, present[:, :, None] & present[:, None, :] & off
 
 
 def _exchanges(D, V, agree, present, broken, partner, med, med_var, sigmas):

@@ -95,9 +95,7 @@ def _run(scene: Scene, config: Config | None, progress: Progress | None) -> RunR
     with _timed(timings, "triangulation"):
         tracks = triangulation.scene_tracks(scene, config.triangulation)  # (F, N, 3)
         # two points' tracks exchanged in some frames (a tracker's identity switch) are swapped back, with a warning
-        tracks, _ = identity_switches.repair_switches(tracks, config.identity_switches,
-                                                      config.clustering.threshold_sigmas,
-                                                      config.clustering.floor_variance)
+        tracks, _ = identity_switches.repair_switches(tracks, config.identity_switches, config.clustering)
     progress("triangulation", 1, 1)
 
     with _timed(timings, "segmentation"):

@@ -160,7 +160,8 @@ def test_resolution_under_noisy_hulls_leaves_their_surface_out(seed):
     """Masks a voxel off: half of every frame's surface voxels carved at random. Fitted there, the coverage
     term hands a bar's carved surface to the other bar (5-8 % of the voxels wrong); with the capture's
     tolerance at 2 voxels (the noise ``choose_tolerance`` measures) the surface is left out, and every voxel
-    goes to its own bar (at least 99 % asserted)."""
+    goes to its own bar (at least 99 % asserted). The flat settle is off here, to see the band alone: it gives
+    most of the voxels the fit hands over back, since they are flat (the other bar's motion rebuilds them as well)."""
     from torchseg.grid import dilate
     from torchseg.segmentation.resolution import _noise_band, _resolve
 
@@ -173,7 +174,7 @@ def test_resolution_under_noisy_hulls_leaves_their_surface_out(seed):
             state.hulls[f] = hulls[f] & ~(surface & (torch.rand(hulls[f].shape, generator=g) < 0.5))
         state.masks[:] = True
         state.tolerance = tolerance
-        got, _ = _resolve(state, SegmentationConfig())
+        got, _ = _resolve(state, SegmentationConfig(resolution_flat_margin=0.0))
         idx = state.hull_index
         right[tolerance] = float(((got + 1) == truth[idx[:, 0], idx[:, 1], idx[:, 2]]).double().mean())
     assert right[2] >= 0.99 and right[1] < 0.97, right  # measured 1.0 and 0.92-0.95 (a near tie may flip a voxel)
@@ -780,3 +781,104 @@ def test_a_split_off_segment_keeps_its_parents_motion_only_where_its_points_move
     assert seg_motions._estimate_or_follow(state, bar, f, config, motion_config)
     bar.guesses = {}
     assert not seg_motions._estimate_or_follow(state, bar, f, config, motion_config) and searched == [f]
+
+
+def _dumbbell_state(neck: int = 3):
+    """Two 7-voxel cubes joined along x by a one-voxel neck of ``neck`` voxels, as a bare state for the resolution's
+    flat settle: a grid, the hull's voxels and two segments whose cores are set by the test."""
+    from types import SimpleNamespace
+
+    from torchseg.grid import VoxelGrid
+
+    n = 7 + neck + 7
+    grid = VoxelGrid.from_bounds((0.0, 0.0, 0.0), (0.01 * (n + 1), 0.08, 0.08), 0.01)
+    hull = torch.zeros(grid.shape, dtype=torch.bool)
+    assert hull.shape[0] >= n + 1 and min(hull.shape[1:]) >= 8
+    hull[1:8, 1:8, 1:8] = True
+    hull[8 + neck:8 + neck + 7, 1:8, 1:8] = True
+    hull[8:8 + neck, 4, 4] = True
+    idx = hull.nonzero()
+    state = SimpleNamespace(grid=grid, hull_index=idx, hull_points=grid.index_to_world(idx.double()),
+                            ref_hull=hull, segments=[SimpleNamespace(core=None, points=(), origin=None)
+                                                     for _ in range(2)])
+    return state, idx
+
+
+def test_flat_voxels_are_settled_at_the_neck_not_halfway_between_the_seeds():
+    """Nothing tells the two segments apart (uniform weights, confidence 0 everywhere): the random walk from the
+    seeds cuts the dumbbell at its neck, though the second segment's seed sits right past the neck, nearer to
+    much of the first cube than the first segment's own seed at the cube's far face (nearest-seed would cut there)."""
+    from torchseg.segmentation.resolution import _settle_flat
+
+    state, idx = _dumbbell_state()
+    x = idx[:, 0]
+    a_seed = (x == 1) & (idx[:, 1] == 4) & (idx[:, 2] == 4)
+    b_seed = (x == 11) & (idx[:, 1] == 4) & (idx[:, 2] == 4)  # the second cube's face at the neck
+    state.segments[0].core, state.segments[1].core = a_seed, b_seed
+    V = idx.shape[0]
+    q = torch.full((2, V), 0.5, dtype=torch.float64)
+    config = SegmentationConfig(resolution_flat_margin=0.25)
+    got = _settle_flat(state, config, q, torch.zeros(V, dtype=torch.long), torch.zeros(V, dtype=torch.float64))
+    first_cube, second_cube = x <= 7, x >= 11
+    assert bool((got[first_cube] == 0).all()) and bool((got[second_cube] == 1).all())
+    # the nearest seed would give the first cube's neck side to the second segment
+    pts = state.hull_points
+    nearer_b = (pts - pts[b_seed]).norm(dim=1) < (pts - pts[a_seed]).norm(dim=1)
+    assert int((nearer_b & first_cube).sum()) > 20
+    # off (margin 0): the resolution's own argmax stands
+    off = _settle_flat(state, SegmentationConfig(resolution_flat_margin=0.0), q, torch.zeros(V, dtype=torch.long),
+                       torch.zeros(V, dtype=torch.float64))
+    assert bool((off == 0).all())
+
+
+def test_flat_settle_keeps_decided_voxels_and_respects_the_margin():
+    """Decided voxels (confidence above the margin) keep their segment and seed the walk; a flat voxel only goes to a
+    segment whose weight is within the margin of its top one; a flat region no seed reaches keeps its argmax."""
+    from torchseg.segmentation.resolution import _settle_flat
+
+    state, idx = _dumbbell_state()
+    x = idx[:, 0]
+    V = idx.shape[0]
+    decided_b = x >= 14  # the second cube's far half: decided for segment 1
+    q = torch.full((2, V), 0.5, dtype=torch.float64)
+    q[:, decided_b] = torch.tensor([[0.0], [1.0]], dtype=torch.float64)
+    resolved = torch.where(decided_b, 1, 0)
+    confidence = torch.where(decided_b, 1.0, 0.0).double()
+    config = SegmentationConfig(resolution_flat_margin=0.25)
+    got = _settle_flat(state, config, q, resolved, confidence)
+    assert bool((got[x >= 11] == 1).all())  # the walk from the decided half fills its cube
+    # only segment 1 has seeds: the first cube, reachable only through the neck, goes to it too
+    assert bool((got[x <= 7] == 1).all())
+    # unless segment 1's weight there is below the margin: then it stays with segment 0
+    q2 = q.clone()
+    q2[:, x <= 7] = torch.tensor([[0.6], [0.3]], dtype=torch.float64)
+    conf2 = torch.where(x <= 7, 0.2, confidence)  # still flat (0.2 < 0.25), but 0.3 < 0.6 - 0.25
+    got2 = _settle_flat(state, config, q2, resolved, conf2)
+    assert bool((got2[x <= 7] == 0).all())
+
+
+def test_random_walker_matches_a_dense_solve_of_the_laplacian_system():
+    """The conjugate-gradient walk against a dense solve of (L_uu + pull I) x = B x_s + pull prior on a random hull."""
+    from torchseg.segmentation.resolution import _face_neighbours, _random_walker
+
+    g = torch.Generator().manual_seed(3)
+    state, idx = _dumbbell_state()
+    V = idx.shape[0]
+    unknown = torch.rand(V, generator=g) < 0.8
+    seed_label = torch.randint(0, 3, (V,), generator=g)
+    prior = torch.rand(3, V, generator=g, dtype=torch.float64)
+    neighbours = _face_neighbours(state)
+    got = _random_walker(neighbours, unknown, seed_label, prior, pull=1e-2, tolerance=1e-10, iterations=5000)
+    # the slow obvious reference: the whole Laplacian, dense
+    A = torch.zeros(V, V, dtype=torch.float64)
+    for v in range(V):
+        for u in neighbours[v].tolist():
+            if u >= 0:
+                A[v, u] = 1.0
+    L = torch.diag(A.sum(1)) - A
+    u, s = unknown, ~unknown
+    onehot = torch.nn.functional.one_hot(seed_label, 3).double().T  # (3, V)
+    rhs = -(L[u][:, s] @ onehot[:, s].T) + 1e-2 * prior[:, u].T  # (W, 3)
+    want = torch.linalg.solve(L[u][:, u] + 1e-2 * torch.eye(int(u.sum()), dtype=torch.float64), rhs).T
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
+    assert float(got.min()) > -1e-6  # probabilities (a maximum principle), up to the pull

@@ -39,7 +39,15 @@ def score_scene(job: tuple[int, str, list[str]]) -> dict:
     torch.set_num_threads(1)
     from torchseg import pipeline
     from torchseg.config import load
-    from torchseg.evaluate import joint_errors, mask_iou, motion_errors, naive_labels, score_run, truth_partition
+    from torchseg.evaluate import (
+        joint_errors,
+        mask_iou,
+        matched_segments,
+        motion_errors,
+        naive_labels,
+        score_run,
+        truth_partition,
+    )
     from torchseg.synthetic import make_scene
 
     syn = make_scene("random", size, seed)
@@ -64,6 +72,10 @@ def score_scene(job: tuple[int, str, list[str]]) -> dict:
     ref = syn.scene.reference_frame
     keep = torch.ones(rot.shape[1], dtype=torch.bool)
     keep[ref] = False
+    undetermined = result.segmentation.undetermined
+    matched = matched_segments(result, syn.truth, part)
+    rot_undetermined = None if undetermined is None else [
+        bool(undetermined[k, f]) if k is not None else False for k in matched for f in range(rot.shape[1]) if keep[f]]
     return {
         "seed": seed, "family": make_family(seed), "segments_true": S,
         "segments_found": len(result.segmentation.segment_ids), "frames": syn.scene.frames,
@@ -74,6 +86,7 @@ def score_scene(job: tuple[int, str, list[str]]) -> dict:
         "ari": acc["cluster_ari"], "joint_mm": found, "joints_missing": len(joints) - len(found),
         "seconds": seconds, "naive_iou": naive_iou, "warnings": len(result.warnings),
         "flagged": _count(result.segmentation.flagged), "undetermined": _count(result.segmentation.undetermined),
+        "rot_undetermined": rot_undetermined,
     }
 
 
@@ -132,6 +145,13 @@ def summary(name: str, rows: list[dict]) -> None:
     print(f"  rotation error over segments x frames: median {quantile(rot, 0.5):.2f} deg, "
           f"p95 {quantile(rot, 0.95):.2f}, max {max(rot, default=math.nan):.1f}; "
           f"frames over 20 deg: {over} of {len(rot)}")
+    if all(r.get("rot_undetermined") is not None for r in ok):  # the motion check marks what the evidence cannot tell
+        pairs = [(x, u) for r in ok for x, u in zip(r["rot"], r["rot_undetermined"])]
+        told = [x for x, u in pairs if not u]
+        marked = [x for x, u in pairs if u]
+        print(f"  ... of the motions not marked undetermined: median {quantile(told, 0.5):.2f} deg, "
+              f"p95 {quantile(told, 0.95):.2f}, over 20 deg {sum(x > 20 for x in told)} of {len(told)}; "
+              f"marked: {len(marked)}, over 20 deg {sum(x > 20 for x in marked)}")
     print(f"  translation error at the centroid: median {quantile(trans, 0.5):.1f} mm, p95 {quantile(trans, 0.95):.1f}")
     print(f"  joint centre error: median {quantile(joints, 0.5):.1f} mm, p90 {quantile(joints, 0.9):.1f}; "
           f"joints not fitted {sum(r['joints_missing'] for r in ok)} of {sum(r['segments_true'] - 1 for r in ok)}")

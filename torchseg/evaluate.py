@@ -175,25 +175,41 @@ def naive_labels(result) -> torch.Tensor:
     return out
 
 
+def _partition(result, truth) -> torch.Tensor:
+    return truth_partition(truth.labels(result.grid), result.hulls[result.scene.reference_frame].cpu())
+
+
+def matched_segments(result, truth, part: torch.Tensor | None = None) -> list[int | None]:
+    """Per true segment: the index (into ``segment_ids``) of the predicted segment whose resolved voxels match it best
+    (IoU), None where the truth has no voxel in the hull or nothing was found."""
+    part = _partition(result, truth) if part is None else part
+    resolved = result.segmentation.resolved.cpu()
+    ids = list(result.segmentation.segment_ids)
+    out = []
+    for s in range(len(truth.segment_names)):
+        true_mask = part == s + 1
+        if not ids or not bool(true_mask.any()):
+            out.append(None)
+            continue
+        out.append(max(range(len(ids)), key=lambda j: mask_iou(resolved == ids[j], true_mask)))
+    return out
+
+
 def motion_errors(result, truth, part: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Per true segment and frame (S_true, F): rotation (degrees) and translation (mm at the true
     segment's centroid) error of the predicted segment that matches it best (resolved IoU)."""
     from .motion import motion_error
 
     seg, grid = result.segmentation, result.grid
-    hull = result.hulls[result.scene.reference_frame].cpu()
-    part = truth_partition(truth.labels(grid), hull) if part is None else part
-    resolved = seg.resolved.cpu()
-    ids = list(seg.segment_ids)
+    part = _partition(result, truth) if part is None else part
     S, F = len(truth.segment_names), truth.motions.batch_shape[1]
     rot = torch.full((S, F), float("nan"), dtype=torch.float64)
     trans = torch.full((S, F), float("nan"), dtype=torch.float64)
     motions = seg.motions.to("cpu", torch.float64)
-    for s in range(S):
-        true_mask = part == s + 1
-        if not ids or not bool(true_mask.any()):
+    for s, k in enumerate(matched_segments(result, truth, part)):
+        if k is None:
             continue
-        k = max(range(len(ids)), key=lambda j: mask_iou(resolved == ids[j], true_mask))
+        true_mask = part == s + 1
         centre = grid.index_to_world(true_mask.nonzero().double()).mean(0).expand(F, 3)
         r, t = motion_error(motions[k], truth.motions[s].to(dtype=torch.float64), centre)
         rot[s], trans[s] = r * 180 / 3.141592653589793, t * 1000

@@ -11,7 +11,9 @@ components that hold the segment's seeds (the voxels at its observation points).
 shrink as frames accrue, so the region claimed by two segments near a joint shrinks. Labels
 (FORMAT.md): -1 outside the hull, 0 unassigned, -2 ambiguous, k >= 1 segment k. Past the paper, a final resolution
 gives every hull voxel one segment: the assignment under which the segments, moved by
-their motions, best rebuild every folded frame's hull (``_resolve``). The labels also
+their motions, best rebuild every folded frame's hull (``_resolve``); where several rebuild it as well (a joint
+turning about a symmetric part), a random walk from the decided voxels and the segments' points settles the voxel
+(``_settle_flat``). The labels also
 break ties: a voxel several masks claim goes to the segments whose motions keep it well
 inside every frame's hull by a stricter, anti-aliased test (``_tie_break``), when any
 does. Points the rigidity clustering left undecided are placed at the end by the
@@ -35,7 +37,7 @@ Layout, one concept a module; each imports only those above it in this list:
 - ``tolerance``: the capture's tolerance from the hull noise (``choose_tolerance``)  (consistency, masks)
 - ``motions``: each segment's motion per frame, ``refine_history``                 (config, state, masks)
 - ``growth``: splits, segments found in unclaimed volume, their pruning            (state, masks, motions)
-- ``resolution``: ``_resolve`` and its terms (``CoverageFit``, ``_splat_corners``)  (consistency, masks)
+- ``resolution``: ``_resolve``, its terms (``CoverageFit``, ``_splat_corners``), ``_settle_flat``  (consistency, masks)
 - ``finish``: ``fold_frame``, ``finish``, ``relabel``: what the pipeline calls     (all of the above)
 
 Every name is importable from ``torchseg.segmentation`` as before the split, but ``_dilate`` and

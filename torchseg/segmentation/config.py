@@ -64,6 +64,10 @@ class SegmentationConfig:
     distance from that segment's core beyond the nearest core's (decides where the motions cannot)"""
     resolution_proximity_margin: float = 4.0
     """voxels: the proximity term's dead zone; a core at most this much farther than the nearest costs nothing"""
+    resolution_flat_margin: float = 0.5
+    """a voxel whose resolved weight leads the runner-up by less than this (the segments' motions rebuild the frames
+    as well with either: a joint turning about a symmetric part) is settled by a random walk from the decided voxels
+    and the segments' cores, among the segments within this margin of its top weight; 0: off"""
     strict_share: float = 0.7
     """a voxel two segments claim goes to those that move it well inside every frame: to at least this share of its
     reference fraction inside (hull fractions; without them: the nearest voxel occupied); 0: no tie-break"""
@@ -84,7 +88,8 @@ class SegmentationConfig:
             check_number(f"segmentation.{name}", getattr(self, name), integer=True, minimum=0)
         for name in ("seed_radius_voxels", "min_core_consistency", "new_segment_volume", "new_segment_fraction",
                      "resolution_step", "resolution_smoothness", "resolution_proximity",
-                     "resolution_proximity_margin", "strict_share", "placement_distance", "noise_share", "tolerance_m"):
+                     "resolution_proximity_margin", "resolution_flat_margin", "strict_share", "placement_distance",
+                     "noise_share", "tolerance_m"):
             check_number(f"segmentation.{name}", getattr(self, name), minimum=0)
 
     def least_tolerance(self, voxel_size: float) -> int:

@@ -1,6 +1,7 @@
 """The final resolution: every reference hull voxel given to the segment under which the
 segments, moved by their motions, best rebuild every folded frame's hull (``_resolve``; the
-coverage term ``CoverageFit`` and its trilinear splat, the smoothness and proximity terms)."""
+coverage term ``CoverageFit`` and its trilinear splat, the smoothness and proximity terms), and the random walk
+that settles the voxels it leaves flat (``_settle_flat``, ``_random_walker``)."""
 
 from __future__ import annotations
 
@@ -37,9 +38,12 @@ def _resolve(state, config) -> tuple[torch.Tensor, torch.Tensor]:
     extends the decided regions. The proximity term (g: the distance in voxels from a voxel to
     each segment's core, ``_core_distances``) settles what neither decides: where a joint turns
     about a segment's own axis or a symmetric part, the motions put a voxel in the same place
-    under either segment in every frame, and it goes to the nearer segment. Minimised by
+    under either segment in every frame, and it goes to the nearer segment (off by default: the
+    flat settle below does this better). Minimised by
     exponentiated gradient from the uniform assignment; confidence is the margin of the top
-    q over the runner-up.
+    q over the runner-up. Where that margin is below ``resolution_flat_margin`` the data did not
+    decide, and the voxel is settled by a random walk from the decided voxels (``_settle_flat``);
+    the confidence returned is still the margin.
     """
     S, V = len(state.segments), state.hull_points.shape[0]
     dev = state.ref_hull.device
@@ -80,7 +84,88 @@ def _resolve(state, config) -> tuple[torch.Tensor, torch.Tensor]:
         log_q = log_q - _log_sum_per_voxel(log_q, vox_of, V)
     q = torch.zeros(S, V, dtype=log_q.dtype, device=dev).index_put_((seg_of, vox_of), log_q.exp())
     top = torch.topk(q, k=2, dim=0)
-    return top.indices[0], (top.values[0] - top.values[1]).clamp(0, 1)
+    resolved, confidence = top.indices[0], (top.values[0] - top.values[1]).clamp(0, 1)
+    if config.resolution_flat_margin > 0:
+        resolved = _settle_flat(state, config, q, resolved, confidence, allowed)
+    return resolved, confidence
+
+
+def _settle_flat(state, config, q: torch.Tensor, resolved: torch.Tensor, confidence: torch.Tensor,
+                 allowed: torch.Tensor | None = None) -> torch.Tensor:
+    """(V,) ``resolved`` where the voxels the coverage leaves flat are settled by a random walk from the decided ones.
+
+    Where a joint turns about a symmetric part (a cylinder about its own axis, a robot's stacked yaw joints), every
+    segment allowed there moves the voxels onto the same volume in every frame: the assignment stays near uniform and
+    its argmax is noise. The voxels whose top weight leads the runner-up by less than ``resolution_flat_margin`` are
+    the unknowns of a random walker (``_random_walker``) on the hull's face-neighbour graph: the voxels the
+    resolution gave a segment decisively, and every segment's core (the voxels at its points), are its seeds; each
+    flat voxel goes to the segment a walk from it most likely reaches first, among those within the margin of its
+    top weight. A walk crosses a narrow neck rarely, so the boundary it draws through a flat region lies at the
+    region's narrowest cross-section, where a joint is, rather than halfway between the seeds. A core voxel only seeds
+    a segment ``allowed`` (S, V) to take it (default: all)."""
+    flat = confidence < config.resolution_flat_margin
+    if not bool(flat.any()):
+        return resolved
+    core = _cores(state, config)
+    if allowed is not None:
+        core = core & allowed
+    pinned = core.sum(0) == 1  # a voxel at one segment's points is that segment's
+    seed_label = torch.where(pinned, core.to(torch.int8).argmax(0), resolved)
+    unknown = flat & ~pinned
+    if not bool(unknown.any()):
+        return seed_label
+    reach = _random_walker(_face_neighbours(state), unknown, seed_label, q)  # (S, W)
+    sub = q[:, unknown]
+    near_top = sub >= sub.max(0).values - config.resolution_flat_margin
+    out = seed_label.clone()
+    out[unknown] = torch.where(near_top, reach, -math.inf).argmax(0)
+    return out
+
+
+def _random_walker(neighbours: torch.Tensor, unknown: torch.Tensor, seed_label: torch.Tensor, prior: torch.Tensor,
+                   pull: float = 1e-3, iterations: int = 1000, tolerance: float = 1e-5) -> torch.Tensor:
+    """(S, W): for each of the W ``unknown`` voxels (V,) bool, the probability that a random walk on the graph
+    ``neighbours`` (V, k; -1 for none) reaches a seed of each segment first, every other voxel a seed of
+    ``seed_label`` (V,) in 0..S-1 (Grady, *Random walks for image segmentation*, 2006).
+
+    The probabilities are harmonic on the unknowns: L_uu x = -L_us x_s, per segment, with L the graph Laplacian. A
+    small pull (``pull``) towards ``prior`` (S, V) keeps the system definite where an unknown region touches no seed,
+    which then keeps the prior. Solved by conjugate gradients, every segment's column at once, each step one sparse
+    product over the unknowns' edges."""
+    S, V = prior.shape
+    dev, dtype = prior.device, prior.dtype
+    where = unknown.nonzero()[:, 0]
+    local = torch.full((V,), -1, dtype=torch.long, device=dev)
+    local[where] = torch.arange(where.shape[0], device=dev)
+    nbr = neighbours[where]  # (W, k)
+    has = nbr >= 0
+    nbr_local = torch.where(has, local[nbr.clamp_min(0)], -1)  # the unknown neighbours' local index
+    seed_edge = has & (nbr_local < 0)
+    onehot = torch.nn.functional.one_hot(seed_label[nbr.clamp_min(0)], S).to(dtype)  # (W, k, S)
+    rhs = (onehot * seed_edge[..., None]).sum(1).T + pull * prior[:, where]  # (S, W)
+    diag = has.sum(1).to(dtype) + pull
+    inner = (nbr_local >= 0).to(dtype)
+    gather = nbr_local.clamp_min(0)
+
+    def apply(x):  # (S, W): (D + pull) x - sum of the unknown neighbours' x
+        return diag * x - (x[:, gather] * inner).sum(-1)
+
+    x = prior[:, where].clone()
+    r = rhs - apply(x)
+    p = r.clone()
+    rr = (r * r).sum(1, keepdim=True)
+    stop = tolerance ** 2 * (rhs * rhs).sum(1, keepdim=True)
+    for _ in range(iterations):  # conjugate gradients; the loop is over steps, voxels and segments stay batched
+        if bool((rr <= stop).all()):
+            break
+        Ap = apply(p)
+        alpha = rr / (p * Ap).sum(1, keepdim=True).clamp_min(torch.finfo(dtype).tiny)
+        x = x + alpha * p
+        r = r - alpha * Ap
+        rr_next = (r * r).sum(1, keepdim=True)
+        p = r + rr_next / rr.clamp_min(torch.finfo(dtype).tiny) * p
+        rr = rr_next
+    return x
 
 
 def _proximity(state, config, seg_of: torch.Tensor, vox_of: torch.Tensor) -> torch.Tensor:

@@ -303,3 +303,122 @@ def test_an_undetermined_motion_is_said_and_written(arm, tmp_path):
     config = load(None, [f"hull.voxel_size={syn.voxel_size}", *sorted(off)])
     page = (write_run(dataclasses.replace(done, config=config), tmp_path / "run") / "report.html").read_text()
     assert "undetermined frames" in page and f"{int(checked.undetermined[1].sum())}: " in page
+
+
+class _FlatContext:
+    """A stand-in for the check's evidence: segments (S) of own voxels along z, none seeing a point but those in
+    ``seen``; ``evaluate`` says the share out of the hull is ``cost(turned)`` for candidates (flat: 0 for all)."""
+
+    def __init__(self, S, F, seen=(), cost=None):
+        ring = torch.tensor([[0, 0], [0.01, 0], [-0.01, 0], [0, 0.01], [0, -0.01]], dtype=torch.float64)
+        z = torch.linspace(-0.1, 0.1, 10, dtype=torch.float64)
+        rod = torch.cat([ring[None].expand(10, 5, 2), z[:, None, None].expand(10, 5, 1)], -1).reshape(50, 3)
+        self.own = rod.expand(S, 50, 3).clone()  # a rod along z: its long principal axis is z exactly
+        self.own_mask = torch.ones(S, 50, dtype=torch.bool)
+        self.centre = self.own.mean(1)
+        self.pts_mask = torch.zeros(S, F, 1, dtype=torch.bool)
+        for s in seen:
+            self.pts_mask[s] = True
+        self.reference_frame = 0
+        self.cost = cost
+
+    def evaluate(self, cand):
+        S, F, K = cand.batch_shape
+        share = torch.zeros(S, F, K, dtype=torch.float64)
+        if self.cost is not None:
+            share = share + self.cost(cand)
+        return share, torch.full((S, F, K), math.nan, dtype=torch.float64)
+
+
+def _hinged(F, spin_deg):
+    """(2, F) motions: segment 0 turns about x; segment 1 (a rod along z) hangs from it on a hinge across the rod
+    (about y, which no turn about the rod's own axis z can give), and its motion carries a spin of ``spin_deg``
+    per frame about the rod's axis through the rod's centroid (what a volume-only search may end on)."""
+    base_angle = torch.linspace(0, 0.6, F, dtype=torch.float64)
+    hinge_angle = torch.linspace(0, -0.8, F, dtype=torch.float64)
+    R0 = axis_angle_to_matrix(torch.stack([base_angle, 0 * base_angle, 0 * base_angle], -1))
+    R1_true = R0 @ axis_angle_to_matrix(torch.stack([0 * hinge_angle, hinge_angle, 0 * hinge_angle], -1))
+    spin = torch.deg2rad(torch.arange(F, dtype=torch.float64) * spin_deg)
+    R1 = R1_true @ axis_angle_to_matrix(torch.stack([0 * spin, 0 * spin, spin], -1))
+    t = torch.zeros(F, 3, dtype=torch.float64)
+    return RigidMotion(torch.stack([R0, R1]), torch.stack([t, t])), R1_true
+
+
+def test_the_spin_of_a_pointless_undetermined_rod_is_taken_from_its_hinge_neighbour():
+    """A spin about the rod's own axis that the volume cannot see is undone exactly: the hinge across the rod leaves it
+    least turned against its neighbour at the true spin; the closed form matches a dense search over the angle."""
+    F = 6
+    motions, R1_true = _hinged(F, spin_deg=9.0)
+    ctx = _FlatContext(2, F, seen=(0,))
+    undetermined = torch.zeros(2, F, dtype=torch.bool)
+    undetermined[1, 1:] = True
+    contact = torch.tensor([[0, 40], [40, 0]])
+    out, completed, partner = motion_check._complete_spins(ctx, motions, undetermined, contact)
+    assert torch.equal(completed, undetermined) and bool((partner[1, 1:] == 0).all()) and bool((partner[0] == -1).all())
+    err = torch.rad2deg(motion_check.rotation_angle(out.R[1].transpose(-1, -2) @ R1_true))
+    assert float(err.max()) < 1e-6
+    assert torch.equal(out.R[0], motions.R[0])
+    # the closed form against a dense search of trace(R_n^T R Rot(a, phi)) over phi
+    a = torch.linalg.eigh((ctx.own[1] - ctx.centre[1]).T @ (ctx.own[1] - ctx.centre[1])).eigenvectors[:, 2]
+    phis = torch.linspace(-math.pi, math.pi, 7201, dtype=torch.float64)
+    turns = axis_angle_to_matrix(phis[:, None] * a)
+    for f in range(1, F):
+        score = (motions.R[0, f].T @ motions.R[1, f] @ turns).diagonal(dim1=-2, dim2=-1).sum(-1)
+        dense = motions.R[1, f] @ turns[score.argmax()]
+        gap = torch.rad2deg(motion_check.rotation_angle(dense.T @ out.R[1, f]))
+        assert float(gap) < 0.1  # the dense grid's step is 0.05 degrees
+    # the centroid stays where the motion took it: the turn is about the rod's own axis through its centroid
+    c = ctx.centre[1]
+    torch.testing.assert_close(out.R[1] @ c + out.t[1], motions.R[1] @ c + motions.t[1], atol=1e-12, rtol=0)
+
+
+def test_spin_completion_keeps_points_refuses_a_visible_turn_and_runs_in_rounds():
+    """A segment that sees a point is left alone; a turn the volume would see (its share out of the hull grows past
+    one robust standard deviation) is refused; a rod touching only another undetermined rod follows it in a second
+    round; with no determined neighbour nothing changes."""
+    F = 5
+    motions, _ = _hinged(F, spin_deg=9.0)
+    three = RigidMotion(torch.cat([motions.R, motions.R[1:]]), torch.cat([motions.t, motions.t[1:]]))
+    undetermined = torch.zeros(3, F, dtype=torch.bool)
+    undetermined[1:, 1:] = True
+    chain = torch.tensor([[0, 30, 0], [30, 0, 30], [0, 30, 0]])  # 0 - 1 - 2
+    out, completed, partner = motion_check._complete_spins(_FlatContext(3, F, seen=(0,)), three, undetermined, chain)
+    assert torch.equal(completed, undetermined)
+    assert bool((partner[1, 1:] == 0).all()) and bool((partner[2, 1:] == 1).all())
+    # segment 2 sees a point: its undetermined motion is the points' business, not the spin completion's
+    out, completed, _ = motion_check._complete_spins(_FlatContext(3, F, seen=(0, 2)), three, undetermined, chain)
+    assert not bool(completed[2].any()) and torch.equal(out.R[2], three.R[2])
+    # a turn that moves voxels out of the hull (a cost that grows with any change from the given motion) is refused
+    def visible(cand):
+        return (cand.R - three.R[:, :, None]).flatten(-2).norm(dim=-1)
+
+    out, completed, _ = motion_check._complete_spins(_FlatContext(3, F, seen=(0,), cost=visible), three,
+                                                     undetermined, chain)
+    assert not bool(completed.any()) and torch.equal(out.R, three.R)
+    # nothing determined to follow
+    out, completed, _ = motion_check._complete_spins(_FlatContext(3, F), three, torch.ones(3, F, dtype=torch.bool),
+                                                     chain)
+    assert not bool(completed.any())
+
+
+def test_a_pointless_link_of_a_procedural_chain_takes_its_spin_from_its_neighbours():
+    """Procedural chain seed 30 at 1 cm: its third link has no point, and the 6-D volume search leaves its turn
+    about its own axis anywhere (8-62 degrees off in 14 frames, 11 of them over 20, all marked undetermined). With
+    the spin taken from its neighbours every frame is within 12 degrees (7-10 measured: the ball joint's twist),
+    one warning names the segment, and no other segment's motion changes."""
+    syn = make_scene("random", "full", seed=30)
+    config = load(None, [f"hull.voxel_size={syn.voxel_size}", "motion_check.complete_spin=false"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = pipeline.run(syn.scene, config)
+    before, _ = motion_errors(result, syn.truth)
+    link = syn.truth.segment_names.index("link2")
+    assert int((before[link] > 20).sum()) >= 8
+    on = dataclasses.replace(result.config.motion_check, complete_spin=True)
+    with pytest.warns(TorchsegWarning, match="turn about its long axis of .* undetermined frame"):
+        seg, _ = check_motions(result.segmentation, result.hulls, result.grid, result.tracks,
+                               result.scene.reference_frame, on)
+    after, _ = motion_errors(dataclasses.replace(result, segmentation=seg), syn.truth)
+    assert float(after[link].max()) < 12
+    others = [s for s in range(len(syn.truth.segment_names)) if s != link]
+    torch.testing.assert_close(after[others], before[others], atol=1e-6, rtol=0)

@@ -39,6 +39,12 @@ rotation is known no better than that. Nothing is replaced (there is nothing bet
 and one warning per segment lists those frames. Measured at 1 cm: every frame of ``arm_hand``'s
 hand (a 3 cm plate with one point, 6.4° off at worst), 25 of the humanoid's 110 motions (the
 forearms about their axes, the one 5.8° off among them), none on ``arm`` and ``chain``.
+
+**Spins completed** (``complete_spin``): where an undetermined segment sees no point in that frame,
+its turn about its own long axis is whatever the volume search ended on; it takes instead the turn
+that leaves it least turned against the determined neighbour it touches most (exact behind a hinge
+across the segment), kept where the volume evidence stays within one robust standard deviation
+(``_complete_spins``). The motion stays marked undetermined; one warning per segment.
 """
 
 from __future__ import annotations
@@ -83,13 +89,17 @@ class MotionCheckConfig:
     undetermined_deg: float = 5.0
     """a motion whose evidence tells it from one turned this many degrees (about the segment's principal axes,
     through its points) by less than one robust standard deviation is marked undetermined (0: not tested)"""
+    complete_spin: bool = True
+    """an undetermined motion of a segment that sees no point in that frame takes the turn about its long axis that
+    leaves it least turned against its most touching determined neighbour, where its volume evidence stays within
+    one robust standard deviation (false: left as the search found it)"""
     max_voxels: int = 4096
     """the volume evidence samples at most this many of a segment's own reference voxels (evenly)"""
     chunk_bytes: int = 256 * 2**20
     """memory budget (bytes) of the batched evaluation of the candidate motions"""
 
     def __post_init__(self):
-        for name in ("enabled", "replace"):
+        for name in ("enabled", "replace", "complete_spin"):
             check_flag(f"motion_check.{name}", getattr(self, name))
         check_number("motion_check.threshold", self.threshold, minimum=0, maximum=1)
         check_number("motion_check.spread", self.spread, above=0)
@@ -190,6 +200,9 @@ def check_motions(seg: Segmentation, hulls, grid: VoxelGrid, tracks: Tracks, ref
     if config.undetermined_deg > 0:
         undetermined = _undetermined(ctx, final, math.radians(config.undetermined_deg)) & not_ref
         _warn_undetermined(seg, undetermined, config.undetermined_deg)
+        if config.complete_spin:
+            final, completed, partner = _complete_spins(ctx, final, undetermined, _contact(seg, grid))
+            _warn_completed(seg, completed, partner)
     out = dataclasses.replace(seg, motions=final.to(seg.motions.device, seg.motions.dtype), scores=scores,
                               motion_confidence=conf.gather(-1, chosen[..., None])[..., 0].clamp(0, 1).float(),
                               flagged=flagged, replaced=replaced, undetermined=undetermined)
@@ -365,6 +378,77 @@ def _undetermined(ctx: _Context, motions: RigidMotion, angle: float) -> torch.Te
     return gap < 1
 
 
+def _contact(seg: Segmentation, grid: VoxelGrid) -> torch.Tensor:
+    """(S, S) how many face-neighbouring voxel pairs of the resolved labels each two segments share."""
+    from .kinematics import segment_adjacency
+
+    return segment_adjacency(seg.resolved, grid, seg.segment_ids).contact.to(seg.resolved.device)
+
+
+def _complete_spins(ctx: _Context, motions: RigidMotion, undetermined: torch.Tensor,
+                    contact: torch.Tensor) -> tuple[RigidMotion, torch.Tensor, torch.Tensor]:
+    """Undetermined motions of segments that see no point, completed about their long axis from a neighbour.
+
+    A limb-like segment without a point in a frame is placed by its volume alone, and a near-cylinder's volume does
+    not change as it turns about its own (long) axis: that turn is whatever the search ended on. Its joints say more:
+    a hinge across the segment, or a ball joint that does not twist, leaves it least turned against its neighbour.
+    So each such motion (S, F) takes the turn phi about the long principal axis of its own voxels, through their
+    centroid, that maximises trace(R_n^T R Rot(a, phi)) (closed form: the least rotation relative to the neighbour
+    n), n the determined neighbour it touches most (``contact`` (S, S)); a segment completed in one round is a
+    neighbour in the next. The turned motion is kept only where its share of voxels out of the hull stays within
+    one robust standard deviation of the original's (the determinacy test's scale): the volume did not see the turn.
+
+    Returns the motions, (S, F) bool completed, and (S, F) long the neighbour each completed motion followed (-1)."""
+    S, F = motions.batch_shape
+    dev = motions.R.device
+    completed = torch.zeros(S, F, dtype=torch.bool, device=dev)
+    partner = torch.full((S, F), -1, dtype=torch.long, device=dev)
+    open_ = undetermined & (ctx.pts_mask.sum(-1) == 0) & ctx.own_mask.any(-1)[:, None]  # (S, F)
+    if S < 2 or not bool(open_.any()):
+        return motions, completed, partner
+    X = torch.where(ctx.own_mask[..., None], ctx.own - ctx.centre[:, None], 0.0)
+    axis = torch.linalg.eigh(X.transpose(1, 2) @ X).eigenvectors[..., 2]  # (S, 3) the long axis
+    not_ref = torch.ones(F, dtype=torch.bool, device=dev)
+    not_ref[ctx.reference_frame] = False
+    share0, _ = ctx.evaluate(RigidMotion(motions.R[:, :, None], motions.t[:, :, None]))
+    voxel = 1 / ctx.own_mask.sum(-1).clamp_min(1).to(share0.dtype)
+    _, vol_scale = _robust(share0[..., 0], not_ref, voxel)
+    touching = (contact > 0) & ~torch.eye(S, dtype=torch.bool, device=dev)
+    for _ in range(S):  # rounds: a completed segment becomes a neighbour; S ~ 10, one or two rounds in practice
+        known = ~undetermined | completed  # (S, F)
+        weight = torch.where(touching[:, None, :] & known.T[None], contact[:, None, :].to(share0.dtype), -1.0)
+        best, n = weight.max(-1)  # (S, F) the most touching determined neighbour
+        todo = open_ & ~completed & (best > 0)
+        if not bool(todo.any()):
+            break
+        A = motions.R[n, torch.arange(F, device=dev)[None]].transpose(-1, -2) @ motions.R  # (S, F, 3, 3)
+        a = axis[:, None].expand(S, F, 3)
+        cross = _skew(a)
+        sin = (A @ cross).diagonal(dim1=-2, dim2=-1).sum(-1)
+        cos = A.diagonal(dim1=-2, dim2=-1).sum(-1) - (a[..., None, :] @ A @ a[..., None])[..., 0, 0]
+        phi = torch.atan2(sin, cos)  # (S, F) maximises trace(A Rot(a, phi))
+        turned = _turned(motions, ctx.centre[:, None].expand(S, F, 3), (a * phi[..., None])[:, :, None], 1.0)
+        turned = RigidMotion(turned.R[:, :, 0], turned.t[:, :, 0])  # (S, F): the +phi turn
+        share, _ = ctx.evaluate(RigidMotion(turned.R[:, :, None], turned.t[:, :, None]))
+        flat = ((share[..., 0] - share0[..., 0]) / vol_scale[:, None]).nan_to_num(math.inf) < 1
+        take = todo & flat
+        if not bool(take.any()):
+            break
+        motions = RigidMotion(torch.where(take[..., None, None], turned.R, motions.R),
+                              torch.where(take[..., None], turned.t, motions.t))
+        completed |= take
+        partner = torch.where(take, n, partner)
+        open_ &= ~todo  # tried once: a refused turn is not retried against another neighbour
+    return motions, completed, partner
+
+
+def _skew(a: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) the cross-product matrix of (..., 3)."""
+    z = torch.zeros_like(a[..., 0])
+    return torch.stack([torch.stack([z, -a[..., 2], a[..., 1]], -1), torch.stack([a[..., 2], z, -a[..., 0]], -1),
+                        torch.stack([-a[..., 1], a[..., 0], z], -1)], -2)
+
+
 def _turned(motions: RigidMotion, pivot: torch.Tensor, axes: torch.Tensor, angle: float) -> RigidMotion:
     """(S, F, 2A): each motion (S, F) preceded by a turn of ``angle`` (rad) about each axis (S, F, A, 3) unit,
     both ways, through the pivot (S, F, 3) in the reference: the pivot goes where the motion takes it."""
@@ -508,6 +592,17 @@ def _warn_undetermined(seg: Segmentation, undetermined: torch.Tensor, degrees: f
         if frames:
             warnings.warn(f"segment {sid}: the evidence does not tell the motion of {len(frames)} frame(s) from one "
                           f"turned {degrees:g} degrees (a near-symmetric shape, or too few points): "
+                          f"{', '.join(map(str, frames))}", TorchsegWarning, stacklevel=3)
+
+
+def _warn_completed(seg: Segmentation, completed: torch.Tensor, partner: torch.Tensor) -> None:
+    for s, sid in enumerate(seg.segment_ids):  # S ~ 10 segments
+        frames = completed[s].nonzero()[:, 0].tolist()
+        if frames:
+            followed = sorted({seg.segment_ids[int(partner[s, f])] for f in frames})
+            warnings.warn(f"segment {sid}: the turn about its long axis of {len(frames)} undetermined frame(s) (no "
+                          f"point seen) is taken from its neighbour{'s' if len(followed) > 1 else ''} "
+                          f"{', '.join(map(str, followed))}, the least turned against it: "
                           f"{', '.join(map(str, frames))}", TorchsegWarning, stacklevel=3)
 
 

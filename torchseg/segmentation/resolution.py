@@ -155,8 +155,8 @@ def _random_walker(neighbours: torch.Tensor, unknown: torch.Tensor, seed_label: 
     p = r.clone()
     rr = (r * r).sum(1, keepdim=True)
     stop = tolerance ** 2 * (rhs * rhs).sum(1, keepdim=True)
-    for _ in range(iterations):  # conjugate gradients; the loop is over steps, voxels and segments stay batched
-        if bool((rr <= stop).all()):
+    for step in range(iterations):  # conjugate gradients; the loop is over steps, voxels and segments stay batched
+        if step % 16 == 0 and bool((rr <= stop).all()):  # tested every 16 steps: one host sync, not one a step
             break
         Ap = apply(p)
         alpha = rr / (p * Ap).sum(1, keepdim=True).clamp_min(torch.finfo(dtype).tiny)

@@ -406,8 +406,7 @@ def _complete_spins(ctx: _Context, motions: RigidMotion, undetermined: torch.Ten
     open_ = undetermined & (ctx.pts_mask.sum(-1) == 0) & ctx.own_mask.any(-1)[:, None]  # (S, F)
     if S < 2 or not bool(open_.any()):
         return motions, completed, partner
-    X = torch.where(ctx.own_mask[..., None], ctx.own - ctx.centre[:, None], 0.0)
-    axis = torch.linalg.eigh(X.transpose(1, 2) @ X).eigenvectors[..., 2]  # (S, 3) the long axis
+    axis = _principal_axes(ctx)[:, 2]  # (S, 3) the long axis
     not_ref = torch.ones(F, dtype=torch.bool, device=dev)
     not_ref[ctx.reference_frame] = False
     share0, _ = ctx.evaluate(RigidMotion(motions.R[:, :, None], motions.t[:, :, None]))
@@ -427,8 +426,9 @@ def _complete_spins(ctx: _Context, motions: RigidMotion, undetermined: torch.Ten
         sin = (A @ cross).diagonal(dim1=-2, dim2=-1).sum(-1)
         cos = A.diagonal(dim1=-2, dim2=-1).sum(-1) - (a[..., None, :] @ A @ a[..., None])[..., 0, 0]
         phi = torch.atan2(sin, cos)  # (S, F) maximises trace(A Rot(a, phi))
-        turned = _turned(motions, ctx.centre[:, None].expand(S, F, 3), (a * phi[..., None])[:, :, None], 1.0)
-        turned = RigidMotion(turned.R[:, :, 0], turned.t[:, :, 0])  # (S, F): the +phi turn
+        turn = axis_angle_to_matrix(a * phi[..., None])  # (S, F, 3, 3) about the axis through the centroid
+        c = ctx.centre[:, None, :, None]
+        turned = RigidMotion(motions.R @ turn, (motions.R @ (c - turn @ c))[..., 0] + motions.t)
         share, _ = ctx.evaluate(RigidMotion(turned.R[:, :, None], turned.t[:, :, None]))
         flat = ((share[..., 0] - share0[..., 0]) / vol_scale[:, None]).nan_to_num(math.inf) < 1
         take = todo & flat
@@ -459,11 +459,16 @@ def _turned(motions: RigidMotion, pivot: torch.Tensor, axes: torch.Tensor, angle
     return RigidMotion(R, t)
 
 
+def _principal_axes(ctx: _Context) -> torch.Tensor:
+    """(S, 3, 3): each segment's principal axes of its own voxels about their centroid, as rows, the longest last."""
+    X = torch.where(ctx.own_mask[..., None], ctx.own - ctx.centre[:, None], 0.0)  # (S, V, 3)
+    return torch.linalg.eigh(X.transpose(1, 2) @ X).eigenvectors.transpose(1, 2)
+
+
 def _turn_axes(ctx: _Context, ref_pts: torch.Tensor, seen: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
     """(S, F, 4, 3) unit axes to turn each segment about in each frame: the principal axes of its own voxels,
     and the line through its points where two are seen (else the first principal axis again)."""
-    X = torch.where(ctx.own_mask[..., None], ctx.own - ctx.centre[:, None], 0.0)  # (S, V, 3)
-    axes = torch.linalg.eigh(X.transpose(1, 2) @ X).eigenvectors.transpose(1, 2)  # (S, 3, 3) rows
+    axes = _principal_axes(ctx)  # (S, 3, 3) rows
     axes = axes[:, None].expand(-1, count.shape[1], -1, -1)  # (S, F, 3, 3)
     order = torch.argsort((~seen).to(torch.int8), dim=-1, stable=True)  # (S, F, P) seen points first
     first = ref_pts.gather(2, order[..., :1, None].expand(-1, -1, 1, 3))[:, :, 0]

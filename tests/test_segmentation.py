@@ -882,3 +882,32 @@ def test_random_walker_matches_a_dense_solve_of_the_laplacian_system():
     want = torch.linalg.solve(L[u][:, u] + 1e-2 * torch.eye(int(u.sum()), dtype=torch.float64), rhs).T
     torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
     assert float(got.min()) > -1e-6  # probabilities (a maximum principle), up to the pull
+
+
+def test_body_refit_weighs_each_observation_by_its_uncertainty():
+    """A still bar whose 4 points are clicked with 1 mm of noise, one of them with 6 mm, and the tracks say so
+    (``Tracks.sigma``): weighed by their inverse variances the fits turn less than with every point weighed alike
+    (the same clicks with one sigma for all), over 16 captures (mean rotation error ratio 0.75 measured); tracks
+    with no sigma (0, as given 3-D tracks without one) are weighed alike."""
+    from torchseg.motion import rotation_angle
+    from torchseg.motion_search import robust_kabsch
+
+    errors = {"weighed": [], "alike": []}
+    for seed in range(16):
+        for kind in errors:
+            state, seg, pts = _noisy_still_bar(seed, sigma=0.001)
+            g = torch.Generator().manual_seed(200 + seed)
+            pts[:, 1] += 0.005 * torch.randn(pts.shape[0], 3, generator=g, dtype=pts.dtype)  # 1 + 5 mm: about 6
+            sigma = torch.full(pts.shape[:2], 0.001, dtype=pts.dtype)
+            if kind == "weighed":
+                sigma[:, 1] = 0.006
+            state.tracks = tracks_from_points3d(pts, sigma)
+            for f in state.folded[1:]:
+                seg.motions[f], _ = robust_kabsch(pts[0], pts[f])
+            assert segmentation.motions._refit_to_body(state, seg, SegmentationConfig(), MotionSearchConfig())
+            errors[kind].append(torch.stack([rotation_angle(seg.motions[f].R) for f in state.folded[1:]]))
+    ratio = float(torch.cat(errors["weighed"]).mean() / torch.cat(errors["alike"]).mean())
+    assert ratio < 0.8, ratio
+    state, seg, pts = _noisy_still_bar(0)
+    weights = segmentation.motions._precisions(state, seg, state.folded)
+    assert torch.equal(weights, torch.ones_like(weights))

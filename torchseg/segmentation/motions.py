@@ -79,7 +79,10 @@ def _refit_to_body(state, seg: Segment, config, motion_config) -> bool:
     (with every point in every frame this changes nothing but the averaged shape noise). The reference frame
     keeps the identity; an observation farther than ``inlier_distance`` from its body position (a wrong
     click) is left out of both; a frame refits where 3 such points remain and are not collinear
-    (``degenerate_distance``, as ``estimate_motion`` decides), else keeps its motion."""
+    (``degenerate_distance``, as ``estimate_motion`` decides), else keeps its motion. Each observation
+    weighs by its inverse variance (``Tracks.sigma``, ``_precisions``) in both the body positions and the fits:
+    a point seen by two cameras at a narrow angle, several millimetres uncertain, no longer turns the fit as much
+    as one seen well."""
     if len(seg.points) < 3 or len(state.folded) < 2:
         return False
     frames = state.folded  # the reference first
@@ -88,11 +91,12 @@ def _refit_to_body(state, seg: Segment, config, motion_config) -> bool:
     observed = torch.nan_to_num(pts)
     motions = RigidMotion.stack([seg.motions[f] for f in frames]).to(dtype=torch.float64)
     refit = torch.zeros(len(frames), dtype=torch.bool, device=pts.device)
+    precision = _precisions(state, seg, frames)  # (T, P) 1 / sigma^2 of every observation
     inlier = present
     for _ in range(BODY_ROUNDS):
         local = motions.inverse().apply(observed)  # (T, P, 3): every observation in reference coordinates
-        w = inlier.to(pts.dtype)
-        body = (local * w[..., None]).sum(0) / w.sum(0).clamp_min(1)[:, None]  # (P, 3)
+        w = inlier.to(pts.dtype) * precision
+        body = (local * w[..., None]).sum(0) / w.sum(0).clamp_min(1e-30)[:, None]  # (P, 3)
         inlier = present & ((local - body).norm(dim=-1) <= motion_config.inlier_distance)
         w = inlier.to(pts.dtype)
         centred = (body - (body * w[..., None]).sum(1, keepdim=True) / w.sum(1).clamp_min(1)[:, None, None])
@@ -101,7 +105,7 @@ def _refit_to_body(state, seg: Segment, config, motion_config) -> bool:
         refit[0] = False  # the reference frame
         if not bool(refit.any()):
             return False
-        fit = kabsch(body.expand_as(observed), observed, w)
+        fit = kabsch(body.expand_as(observed), observed, w * precision)
         motions = RigidMotion(torch.where(refit[:, None, None], fit.R, motions.R),
                               torch.where(refit[:, None], fit.t, motions.t))
     region = _region(state, seg, config, motion_config)
@@ -113,6 +117,18 @@ def _refit_to_body(state, seg: Segment, config, motion_config) -> bool:
         _set_motion(state, seg, f, m, score_motion(region, _search_target(state, f), state.grid, m, motion_config,
                                                    ref_target))
     return True
+
+
+def _precisions(state, seg: Segment, frames: list[int]) -> torch.Tensor:
+    """(T, P) float64: the inverse variance 1 / sigma^2 of each of the segment's points in each of ``frames``
+    (``Tracks.sigma``, its 3-D standard deviation along the worst direction), relative to their median (so that
+    the weights are near 1); 1 where unknown (a track given without its uncertainty)."""
+    sigma = state.tracks.sigma[frames][:, list(seg.points)].to(torch.float64)
+    known = torch.isfinite(sigma) & (sigma > 0)
+    if not bool(known.any()):
+        return known.new_ones(sigma.shape, dtype=torch.float64)
+    typical = sigma[known].median()
+    return torch.where(known, (typical / sigma.clamp_min(1e-12)).square(), 1.0)
 
 
 def _estimate(state, seg: Segment, frame: int, config, motion_config) -> None:

@@ -257,8 +257,8 @@ def test_joint_sums_kept_from_fold_to_fold_match_the_sums_over_every_frame():
         assert _gls_score(kept, k, p, members) == pytest.approx(_gls_score(fresh, k, p, members), rel=1e-9, abs=1e-9)
         assert {e.k for e in sums.entries.values()} == {k}
     # two branches from one state: each scores as the sums over its own frames
-    base = cluster_points(tracks, frames=[1, 2, 3])
-    branches = {last: update_clusters(base, tracks, last) for last in (4, 8)}
+    base = cluster_points(tracks, frames=[1, 2, 3], last=False)
+    branches = {last: update_clusters(base, tracks, last, last=True) for last in (4, 8)}
     for last, branch in branches.items():
         whole = cluster_points(tracks, frames=[1, 2, 3, last])
         assert torch.equal(branch.labels, whole.labels) and torch.equal(branch.ambiguous, whole.ambiguous)
@@ -352,8 +352,13 @@ def test_point_near_a_joint_does_not_merge_the_segments():
     assert len(res.clusters) == 2
     others = torch.arange(j)
     assert adjusted_rand_index(res.labels[others], truth[others]) == 1.0
-    # rigid with both segments and fitting both: left undecided, not forced into either
-    assert res.labels[j] == -1 and res.ambiguous[j] and res.ambiguous.sum() == 1
+    # rigid with both segments and fitting both: while more frames may come, left undecided, not forced into either
+    open_ = cluster_points(tracks, config=ClusteringConfig(floor_m=0.015), last=False)
+    assert torch.equal(open_.labels[others], res.labels[others])
+    assert open_.labels[j] == -1 and open_.ambiguous[j] and open_.ambiguous.sum() == 1
+    # after the last frame it joins the cluster the best partition puts it with, one of the two, still ambiguous
+    assert res.labels[j] in (0, 1) and res.ambiguous[j] and res.ambiguous.sum() == 1
+    assert len(res.clusters) == 2
 
 
 def test_clusters_stop_changing_once_separated():
@@ -579,3 +584,26 @@ def test_bad_inputs_and_tiny_cases():
     assert torch.isnan(ref_only.ratio).all() and not ref_only.ambiguous.any()
     moved = ref_only.to("cpu")
     assert isinstance(moved, PointClusters) and moved.frames == (0,)
+
+
+def test_after_the_last_frame_an_open_point_joins_the_cluster_it_clearly_fits():
+    """Two sets about a hinge that turns only 8 degrees, 0.5 mm of noise: while more frames may come, many points stay
+    open for both clusters (rigid with both so far). After the last, a point joins the one the best partition puts it
+    with where it fits by k sigma better than the other: only ever its own set, and the clusters only grow; one folded
+    on from an open state with ``last`` is the same as ``cluster_points`` over all the frames."""
+    joined = 0
+    for seed in (1, 2):
+        X, truth = hinge(F=12, max_angle=math.radians(8), seed=seed)
+        X = X + 0.0005 * torch.randn(X.shape, generator=torch.Generator().manual_seed(100 + seed), dtype=X.dtype)
+        tracks = tracks_from_points3d(X, sigma=0.0005)
+        open_, closed = cluster_points(tracks, last=False), cluster_points(tracks)
+        assert int((open_.labels < 0).sum()) >= 4
+        new = (open_.labels < 0) & (closed.labels >= 0)
+        joined += int(new.sum())
+        assert bool((closed.labels[open_.labels >= 0] == open_.labels[open_.labels >= 0]).all())  # nobody moved
+        for p in new.nonzero()[:, 0].tolist():
+            members = (closed.labels == closed.labels[p]) & (open_.labels >= 0)
+            assert bool((truth[members] == truth[p]).all()), (seed, p)
+        folded = update_clusters(cluster_points(tracks, frames=range(1, 11), last=False), tracks, 11, last=True)
+        assert torch.equal(folded.labels, closed.labels)
+    assert joined >= 3

@@ -124,7 +124,9 @@ FLOORS = {  # seed: (resolved mean IoU, point ARI, ahead of the naive baseline t
     10: (0.85, 0.95, True),
     14: (0.58, 0.95, True),
     20: (0.85, 0.95, True),
-    24: (0.28, 0.40, False),  # a 3-link robot whose last two links stay one cluster in 6 frames
+    # a 3-link robot whose first two links stay one cluster in 6 frames: two base points that stay open for it join
+    # it after the last frame (0.31 -> 0.64), which counts against the ARI of a merged cluster (0.44 -> 0.33)
+    24: (0.55, 0.30, False),
 }
 
 

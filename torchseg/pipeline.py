@@ -99,7 +99,7 @@ def _run(scene: Scene, config: Config | None, progress: Progress | None) -> RunR
     progress("triangulation", 1, 1)
 
     with _timed(timings, "segmentation"):
-        clusters = clustering.cluster_points(tracks, [], ref, config.clustering)
+        clusters = clustering.cluster_points(tracks, [], ref, config.clustering, last=False)
         state = segmentation.start(hulls[ref], grid, tracks, ref, clusters.clusters,
                                    fractions[ref] if fractions is not None else None)
         framestore.compact_state(state, fractions.levels if fractions is not None else None)
@@ -107,7 +107,8 @@ def _run(scene: Scene, config: Config | None, progress: Progress | None) -> RunR
         order = segmentation.frame_order(F, ref)
         for done, k in enumerate(order, start=1):
             t0 = time.perf_counter()
-            clusters = clustering.update_clusters(clusters, tracks, k, config.clustering)
+            # after the last frame, a point rigid with several clusters takes the best partition's
+            clusters = clustering.update_clusters(clusters, tracks, k, config.clustering, last=done == len(order))
             state = segmentation.fold_frame(state, k, hulls[k], clusters.clusters, config.segmentation, config.motion,
                                             fractions[k] if fractions is not None else None)
             if done == len(order):  # every frame's motion again, against the segments' final own voxels

@@ -62,10 +62,17 @@ the previous one: clusters never merge. A point rejected by every cluster only b
 of that waits in the pool for a frame instead of founding a cluster. A point rigid
 with several clusters stays undecided, label -1 and ``ambiguous``, until the evidence
 rejects all but one; one seen only while the segments were in one relative pose stays
-so for good. The reference frame alone gives one cluster of all points present in it;
-points never present with another have label -1 and are not ambiguous. The result
-depends only on the folded frames and their order: ``cluster_points`` folds them one
-by one exactly as repeated ``update_clusters`` calls would.
+so for good. After the last frame (``last``) no evidence is left to wait for: a point open
+for several clusters joins the one the best partition puts it with, where its joint-test
+score ``(chi2 - dof) / sqrt(2 dof)`` is better than with every other open cluster it was
+seen with by k (= ``threshold_sigmas``) standard deviations; a point near a joint, which
+fits both about as well, stays undecided. (A thigh that moves a few degrees against its
+shin keeps most of its points rigid with both, and without this they were left out of
+its segment for good: procedural quadruped seed 32 kept 1 of its 4 points.) The
+reference frame alone gives one cluster of all points present in it; points never
+present with another have label -1 and are not ambiguous. The result depends only on
+the folded frames and their order: ``cluster_points`` folds them one by one exactly as
+repeated ``update_clusters`` calls would (``last`` at the last).
 
 Layout, one concept a module; each imports only those above it in this list:
 

@@ -23,11 +23,14 @@ def cluster_points(
     frames: Sequence[int] | None = None,
     reference_frame: int = 0,
     config: ClusteringConfig | None = None,
+    last: bool = True,
 ) -> PointClusters:
     """Cluster the points of tracks (points (F, N, 3)) by rigidity over ``frames``.
 
     The reference frame is folded first, then ``frames`` (default: every other frame in
-    order) one after the other, exactly as repeated ``update_clusters`` calls would.
+    order) one after the other, exactly as repeated ``update_clusters`` calls would, the
+    last of them with ``last`` (the default: these are all the frames there will be; False for
+    clusters that more frames will update).
     """
     config = config or ClusteringConfig()
     _check_tracks(tracks)
@@ -47,7 +50,7 @@ def cluster_points(
         pair_frames=torch.zeros(N, N, dtype=torch.long, device=dev), pair_weight=zero,
         pair_offset=zero.clone(), pair_square=zero.clone(),
     )
-    return update_clusters(empty, tracks, [reference_frame, *frames], config)
+    return update_clusters(empty, tracks, [reference_frame, *frames], config, last=last)
 
 
 def update_clusters(
@@ -55,12 +58,15 @@ def update_clusters(
     tracks: Tracks,
     frames: int | Sequence[int],
     config: ClusteringConfig | None = None,
+    last: bool = False,
 ) -> PointClusters:
     """Fold more frames (an int or a sequence, in order) of the same tracks into clusters.
 
     ``tracks`` must be the tracks the clusters were built from (possibly with more frames)
     and ``config`` the same. The clusters of the result refine those of ``clusters`` (see
-    the module docstring); undecided points may join them.
+    the module docstring); undecided points may join them. ``last``: the last of these frames
+    is the last there will be, so a point still open for several clusters after it joins the one
+    the best partition puts it with, rather than wait for evidence that will not come.
     """
     config = config or ClusteringConfig()
     if not isinstance(clusters, PointClusters):
@@ -94,7 +100,8 @@ def update_clusters(
         state, ratios, together = _fold(series, done, len(chunk), state, quantiles, config)
         for t in range(len(chunk)):  # the partition follows the evidence frame by frame
             link = _link(ratios[t], together[t])
-            labels = _step(labels, link, series, done + t + 1, quantiles, config)
+            final = last and s + t == len(frames) - 1
+            labels = _step(labels, link, series, done + t + 1, quantiles, config, last=final)
         done += len(chunk)
         del ratios, together
 

@@ -7,14 +7,17 @@ import torch
 
 from .config import ClusteringConfig
 from .evidence import _Series
-from .joint_test import _fit
+from .joint_test import _fit, _fit_scores
 from .partition import _compact, _linkage, _partition
 
 
-def _step(labels: torch.Tensor, link: torch.Tensor, series: _Series, k: int, quantiles, config: ClusteringConfig):
+def _step(labels: torch.Tensor, link: torch.Tensor, series: _Series, k: int, quantiles, config: ClusteringConfig,
+          last: bool = False):
     """Labels (N,) after the k-th folded frame from those before (N,): split, then join and form
     until nothing moves (see the module docstring). ``link`` (N, N) the pair ratios, NaN: no
-    evidence."""
+    evidence. ``last``: no frame follows, so a point open for several clusters no longer waits for
+    the evidence to reject all but one: it joins the one of them that the best partition puts it with
+    (if exactly one)."""
     N = labels.shape[0]
     rows = torch.arange(N, device=labels.device)
     decided = labels >= 0
@@ -34,14 +37,15 @@ def _step(labels: torch.Tensor, link: torch.Tensor, series: _Series, k: int, qua
         G = fit.shape[1]
         candidates = fit <= 1
         count = candidates.sum(1)
-        target = candidates.to(torch.uint8).argmax(1) if G else torch.zeros_like(labels)
-        join = pool & (count == 1) & together[rows, target] if G else torch.zeros_like(pool)
+        against = _against(labels, best, G)  # (N, G): the best partition keeps p from one of the members
+        # the clusters a point may join: while frames follow, its only open one; after the last, the one of its open
+        # ones that the best partition puts it with, where it fits by k sigma better than the others it was seen with
+        eligible = _clearly_best(candidates, together, best, against, pool, series, k, labels, config) if last \
+            else candidates
+        target = eligible.to(torch.uint8).argmax(1) if G else torch.zeros_like(labels)
+        join = pool & (eligible.sum(1) == 1) & together[rows, target] if G else torch.zeros_like(pool)
         join &= ~_challenged(barred, (pool & (count == 0))[None, :], candidates, target)
-        if G and bool(join.any()):  # the best partition must put p with all of the target's members
-            cols = labels.clamp_min(0)[None, :].expand(N, -1).contiguous()
-            differ = (labels >= 0)[None, :] & (best[:, None] != best[None, :])
-            against = torch.zeros(N, G, dtype=torch.uint8, device=labels.device).scatter_reduce(
-                1, cols, differ.to(torch.uint8), "amax").bool()
+        if G:  # the best partition must put p with all of the target's members
             join &= (best >= 0) & ~against[rows, target]
         if bool(join.any()):
             # newcomers of one cluster must be rigid with each other too, else only the best fit enters
@@ -66,6 +70,33 @@ def _step(labels: torch.Tensor, link: torch.Tensor, series: _Series, k: int, qua
             break
         labels = formed
     return labels
+
+
+def _clearly_best(candidates, together, best, against, pool, series: _Series, k: int, labels: torch.Tensor,
+                  config: ClusteringConfig) -> torch.Tensor:
+    """(N, G) bool: for each point of the pool (N,), the open cluster (candidates (N, G), seen with it: together)
+    that the best partition puts it with (``best``, ``against``), where the joint test's fit score (``_fit_scores``,
+    ~N(0, 1) where it fits) is better than with every other open cluster seen with it by ``threshold_sigmas``."""
+    seen = candidates & together & pool[:, None]
+    eligible = seen & (best >= 0)[:, None] & ~against
+    if not bool(eligible.any()):
+        return eligible
+    z = _fit_scores(series, k, labels, seen, config)  # (N, G), inf where not seen
+    mine = torch.where(eligible, z, float("inf")).amin(1)
+    other = torch.where(seen & ~eligible, z, float("inf")).amin(1)
+    return eligible & (other - mine >= config.threshold_sigmas)[:, None]
+
+
+def _against(labels: torch.Tensor, best: torch.Tensor, G: int) -> torch.Tensor:
+    """(N, G) bool: whether the best partition ``best`` (N,) puts point p apart from some member of cluster g
+    (labels (N,) in 0..G-1, -1 undecided)."""
+    N = labels.shape[0]
+    if G == 0:
+        return torch.zeros(N, 0, dtype=torch.bool, device=labels.device)
+    cols = labels.clamp_min(0)[None, :].expand(N, -1).contiguous()
+    differ = (labels >= 0)[None, :] & (best[:, None] != best[None, :])
+    return torch.zeros(N, G, dtype=torch.uint8, device=labels.device).scatter_reduce(
+        1, cols, differ.to(torch.uint8), "amax").bool()
 
 
 def _form(link: torch.Tensor, labels: torch.Tensor, best: torch.Tensor, rows: torch.Tensor, series: _Series, k: int,

@@ -107,7 +107,7 @@ def _run(scene: Scene, config: Config | None, progress: Progress | None) -> RunR
         order = segmentation.frame_order(F, ref)
         for done, k in enumerate(order, start=1):
             t0 = time.perf_counter()
-            # after the last frame, a point rigid with several clusters takes the best partition's
+            # after the last frame, a point still open for several clusters joins the one it clearly fits best
             clusters = clustering.update_clusters(clusters, tracks, k, config.clustering, last=done == len(order))
             state = segmentation.fold_frame(state, k, hulls[k], clusters.clusters, config.segmentation, config.motion,
                                             fractions[k] if fractions is not None else None)

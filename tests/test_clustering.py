@@ -600,7 +600,9 @@ def test_after_the_last_frame_an_open_point_joins_the_cluster_it_clearly_fits():
         assert int((open_.labels < 0).sum()) >= 4
         new = (open_.labels < 0) & (closed.labels >= 0)
         joined += int(new.sum())
-        assert bool((closed.labels[open_.labels >= 0] == open_.labels[open_.labels >= 0]).all())  # nobody moved
+        d = open_.labels >= 0  # nobody moved: the decided points are grouped as they were
+        before, after = open_.labels[d], closed.labels[d]
+        assert torch.equal(before[:, None] == before[None], after[:, None] == after[None])
         for p in new.nonzero()[:, 0].tolist():
             members = (closed.labels == closed.labels[p]) & (open_.labels >= 0)
             assert bool((truth[members] == truth[p]).all()), (seed, p)

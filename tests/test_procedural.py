@@ -124,8 +124,8 @@ FLOORS = {  # seed: (resolved mean IoU, point ARI, ahead of the naive baseline t
     10: (0.85, 0.95, True),
     14: (0.58, 0.95, True),
     20: (0.85, 0.95, True),
-    # a 3-link robot whose first two links stay one cluster in 6 frames: two base points that stay open for it join
-    # it after the last frame (0.31 -> 0.64), which counts against the ARI of a merged cluster (0.44 -> 0.33)
+    # a 3-link robot whose base cluster also takes a point of the first link in 6 frames; two base points left open
+    # join it after the last frame (0.31 -> 0.64), which counts against the ARI of that merged cluster (0.44 -> 0.33)
     24: (0.55, 0.30, False),
 }
 

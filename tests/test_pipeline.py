@@ -1,11 +1,13 @@
 """End to end against the generator's ground truth (CI-sized scenes; README has the full-size figures)."""
 
+import dataclasses
+
 import pytest
 import torch
 
 from torchseg import pipeline
 from torchseg.config import Config, load
-from torchseg.evaluate import score_run
+from torchseg.evaluate import flat_bound, matched_segments, score_run
 from torchseg.synthetic import make_scene
 
 
@@ -30,6 +32,23 @@ def test_arm_segments_and_motions(arm):
     # the paper's labels after the tie-break of contested voxels: measured 2.3 % here, 2.7 % at 1 cm
     assert acc["ambiguous_fraction"] <= 0.03
     assert acc["mean_iou_labels"] >= 0.95  # measured 0.970
+
+
+def test_the_flat_bound_gives_the_flat_voxels_their_truth_and_keeps_the_rest(arm):
+    """The benchmark's bound on the flat settle: with no voxel flat it is the run's IoU; with every voxel flat and
+    every mask open it is 1 (each true segment has its own match); as run it lies between."""
+    syn, result, acc = arm
+    share, bound = flat_bound(result, syn.truth)
+    assert 0.0 <= share <= 1.0 and acc["mean_iou"] - 1e-9 <= bound <= 1.0
+    seg = result.segmentation
+    decided = dataclasses.replace(result, segmentation=dataclasses.replace(seg, confidence=seg.confidence * 0 + 1))
+    share, bound = flat_bound(decided, syn.truth)
+    assert share == 0.0 and abs(bound - acc["mean_iou"]) < 1e-9
+    matched = matched_segments(result, syn.truth)
+    assert None not in matched and len(set(matched)) == len(matched)
+    flat = dataclasses.replace(seg, confidence=seg.confidence * 0, membership=seg.membership | True)
+    share, bound = flat_bound(dataclasses.replace(result, segmentation=flat), syn.truth)
+    assert share == 1.0 and abs(bound - 1.0) < 1e-9
 
 
 def test_arm_ambiguous_region_shrinks(arm):

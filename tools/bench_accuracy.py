@@ -10,8 +10,10 @@ segments found minus true, motion errors over segments and frames (median and 95
 percentile, degrees and mm at the true segment's centroid, and the worst frame), point
 ARI, median joint centre error (mm; from the true axis line for a hinge), seconds, and the
 resolved IoU of the naive baseline run in the same process (every hull voxel takes the
-cluster of its nearest point, ``evaluate.naive_labels``). Then, per half: median, 10th
-percentile and minimum of each figure, the share of scenes with the exact segment count,
+cluster of its nearest point, ``evaluate.naive_labels``), and what the flat voxels cost: the share of the hull the
+resolution leaves flat (``flat%``, settled by its random walk) and the mean IoU were each of them given its true
+segment's match (``flatIoU``, ``evaluate.flat_bound``: the most a better settle could gain). Then, per half:
+median, 10th percentile and minimum of each figure, the share of scenes with the exact segment count,
 and on how many scenes the pipeline beats the baseline.
 """
 
@@ -40,6 +42,7 @@ def score_scene(job: tuple[int, str, list[str]]) -> dict:
     from torchseg import pipeline
     from torchseg.config import load
     from torchseg.evaluate import (
+        flat_bound,
         joint_errors,
         mask_iou,
         matched_segments,
@@ -64,6 +67,7 @@ def score_scene(job: tuple[int, str, list[str]]) -> dict:
     part = truth_partition(syn.truth.labels(result.grid), result.hulls[result.scene.reference_frame].cpu())
     rot, trans = motion_errors(result, syn.truth, part)
     joints = joint_errors(result, syn.truth, part)
+    flat_share, flat_iou = flat_bound(result, syn.truth, part)
     naive = naive_labels(result)
     S = len(syn.truth.segment_names)
     naive_iou = sum(max((mask_iou(naive == k, part == s) for k in range(1, int(naive.max()) + 1)), default=0.0)
@@ -86,7 +90,7 @@ def score_scene(job: tuple[int, str, list[str]]) -> dict:
         "ari": acc["cluster_ari"], "joint_mm": found, "joints_missing": len(joints) - len(found),
         "seconds": seconds, "naive_iou": naive_iou, "warnings": len(result.warnings),
         "flagged": _count(result.segmentation.flagged), "undetermined": _count(result.segmentation.undetermined),
-        "rot_undetermined": rot_undetermined,
+        "rot_undetermined": rot_undetermined, "flat": flat_share, "flat_bound": flat_iou,
     }
 
 
@@ -113,12 +117,13 @@ def row(r: dict) -> str:
             f"{r['iou']:6.3f} {r['iou_exclusive']:6.3f} {100 * r['ambiguous']:5.1f} "
             f"{quantile(r['rot'], 0.5):6.2f} {quantile(r['rot'], 0.95):6.2f} {max(r['rot'], default=math.nan):7.1f} "
             f"{quantile(r['trans'], 0.5):6.1f} {quantile(r['trans'], 0.95):6.1f} {r['ari']:5.2f} "
-            f"{quantile(r['joint_mm'], 0.5):6.1f} {r['joints_missing']:>3} {r['naive_iou']:6.3f} {r['seconds']:6.1f}")
+            f"{quantile(r['joint_mm'], 0.5):6.1f} {r['joints_missing']:>3} {r['naive_iou']:6.3f} "
+            f"{100 * r['flat']:5.1f} {r['flat_bound']:6.3f} {r['seconds']:6.1f}")
 
 
 HEADER = (f"{'seed':>4} {'family':<9} {'S':>2} {'dS':>3} {'IoU':>6} {'excl':>6} {'amb%':>5} {'rot50':>6} "
           f"{'rot95':>6} {'rotmax':>7} {'mm50':>6} {'mm95':>6} {'ARI':>5} {'jnt50':>6} {'jm':>3} {'naive':>6} "
-          f"{'s':>6}")
+          f"{'flat%':>5} {'flatIoU':>6} {'s':>6}")
 
 
 def summary(name: str, rows: list[dict]) -> None:
@@ -132,6 +137,7 @@ def summary(name: str, rows: list[dict]) -> None:
         "resolved IoU": [r["iou"] for r in ok], "exclusive IoU": [r["iou_exclusive"] for r in ok],
         "ambiguous share": [r["ambiguous"] for r in ok], "naive IoU": [r["naive_iou"] for r in ok],
         "point ARI": [r["ari"] for r in ok], "seconds": [r["seconds"] for r in ok],
+        "flat share": [r["flat"] for r in ok], "flat bound IoU": [r["flat_bound"] for r in ok],
     }
     print(f"  {'figure':<16} {'median':>8} {'p10':>8} {'min':>8} {'max':>8}")
     for k, v in figures.items():

@@ -195,6 +195,39 @@ def matched_segments(result, truth, part: torch.Tensor | None = None) -> list[in
     return out
 
 
+def flat_bound(result, truth, part: torch.Tensor | None = None) -> tuple[float, float]:
+    """What the voxels the resolution left flat cost: their share of the reference hull, and the mean resolved IoU
+    (each true segment against its match, ``matched_segments``, as ``score_run``'s) were each of them given the
+    segment matched to its true segment, where that segment's candidate mask (``membership``) holds it or no mask
+    does. Flat: the resolution's margin (``confidence``) below ``segmentation.resolution_flat_margin``, the voxels
+    its random walk settles. The decided voxels are kept, so the gap to the run's IoU is what a better settle of
+    the flat ones could gain at most (with these segments and motions)."""
+    seg = result.segmentation
+    part = _partition(result, truth) if part is None else part
+    resolved = seg.resolved.cpu().long()
+    hull = resolved >= 0
+    ids = list(seg.segment_ids)
+    matched = matched_segments(result, truth, part)
+    margin = result.config.segmentation.resolution_flat_margin
+    flat = hull & (seg.confidence.cpu() < margin)
+    target = torch.full_like(resolved, -1)  # the index of the segment matched to each voxel's true segment
+    for s, k in enumerate(matched):
+        if k is not None:
+            target[part == s + 1] = k
+    membership = seg.membership.cpu()
+    claimed = membership.any(0)
+    allowed = torch.zeros_like(flat)
+    known = target >= 0
+    at = known.nonzero()
+    allowed[known] = membership[target[known], at[:, 0], at[:, 1], at[:, 2]] | ~claimed[known]
+    lut = torch.tensor(ids, dtype=torch.long)
+    bound = torch.where(flat & allowed, lut[target.clamp_min(0)], resolved)
+    S = len(truth.segment_names)
+    iou = sum(mask_iou(bound == ids[k], part == s + 1) if k is not None else 0.0 for s, k in enumerate(matched)) / S
+    share = float(flat.sum() / hull.sum().clamp_min(1))
+    return share, iou
+
+
 def motion_errors(result, truth, part: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Per true segment and frame (S_true, F): rotation (degrees) and translation (mm at the true
     segment's centroid) error of the predicted segment that matches it best (resolved IoU)."""

@@ -210,10 +210,9 @@ def flat_bound(result, truth, part: torch.Tensor | None = None) -> tuple[float, 
     matched = matched_segments(result, truth, part)
     margin = result.config.segmentation.resolution_flat_margin
     flat = hull & (seg.confidence.cpu() < margin)
-    target = torch.full_like(resolved, -1)  # the index of the segment matched to each voxel's true segment
-    for s, k in enumerate(matched):
-        if k is not None:
-            target[part == s + 1] = k
+    # the index of the segment matched to each voxel's true segment, -1 where none
+    match = torch.tensor([-1 if k is None else k for k in matched], dtype=torch.long)
+    target = torch.where(part > 0, match[(part - 1).clamp_min(0)], -1)
     membership = seg.membership.cpu()
     claimed = membership.any(0)
     allowed = torch.zeros_like(flat)

@@ -16,8 +16,8 @@ def _step(labels: torch.Tensor, link: torch.Tensor, series: _Series, k: int, qua
     """Labels (N,) after the k-th folded frame from those before (N,): split, then join and form
     until nothing moves (see the module docstring). ``link`` (N, N) the pair ratios, NaN: no
     evidence. ``last``: no frame follows, so a point open for several clusters no longer waits for
-    the evidence to reject all but one: it joins the one of them that the best partition puts it with
-    (if exactly one)."""
+    the evidence to reject all but one: it joins the one of them that the best partition puts it with,
+    where it fits that one by ``threshold_sigmas`` better than the others (``_clearly_best``)."""
     N = labels.shape[0]
     rows = torch.arange(N, device=labels.device)
     decided = labels >= 0

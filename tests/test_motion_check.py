@@ -15,7 +15,7 @@ from torchseg import motion_check, pipeline, run, segmentation
 from torchseg.config import load
 from torchseg.errors import ConfigError, ShapeError, TorchsegWarning
 from torchseg.evaluate import motion_errors, truth_partition
-from torchseg.motion import RigidMotion, axis_angle_to_matrix
+from torchseg.motion import RigidMotion, axis_angle_to_matrix, rotation_angle
 from torchseg.motion_check import MotionCheckConfig, check_motions
 from torchseg.outputs.run_folder import segments_json, summary, write_run
 from torchseg.synthetic import generator, make_scene, presets
@@ -303,6 +303,54 @@ def test_an_undetermined_motion_is_said_and_written(arm, tmp_path):
     config = load(None, [f"hull.voxel_size={syn.voxel_size}", *sorted(off)])
     page = (write_run(dataclasses.replace(done, config=config), tmp_path / "run") / "report.html").read_text()
     assert "undetermined frames" in page and f"{int(checked.undetermined[1].sum())}: " in page
+
+
+class _PointContext:
+    """A stand-in for the check's evidence where only points speak: one segment, a box of own voxels (principal
+    axes x, y, z) that sees every turn the same (its share out of the hull a fixed 0.1 with a little noise over
+    the frames; with ``hull_sees`` it grows with any turn), and points ``ref_pts`` (P, 3) seen in every frame,
+    still in every frame; a candidate's point distance is the median of how far it moves them, plus a click
+    noise that varies over the frames."""
+
+    def __init__(self, ref_pts, F=6, hull_sees=False):
+        self.hull_sees = hull_sees
+        g = torch.linspace(-1, 1, 5, dtype=torch.float64)
+        box = torch.cartesian_prod(g * 0.10, g * 0.05, g * 0.02)  # (125, 3)
+        self.own, self.own_mask = box[None], torch.ones(1, box.shape[0], dtype=torch.bool)
+        self.centre = box.mean(0)[None]
+        self.ref_pts = ref_pts[None]
+        self.pts_mask = torch.ones(1, F, ref_pts.shape[0], dtype=torch.bool)
+        self.reference_frame = 0
+        self.noise = 1e-4 * torch.tensor([(-1.0) ** f * (1 + f % 3) for f in range(F)], dtype=torch.float64)
+
+    def evaluate(self, cand):
+        S, F, K = cand.batch_shape
+        moved = cand.apply(self.ref_pts[:, None, None])  # (S, F, K, P, 3)
+        dist = (moved - self.ref_pts[:, None, None]).norm(dim=-1).median(-1).values
+        noise = self.noise[None, :, None]
+        share = 0.1 + noise.expand(S, F, K).clone()
+        if self.hull_sees:  # 5 degrees of any turn: 5 % more of the own voxels out of the hull
+            share = share + 0.01 * rotation_angle(cand.R) / math.radians(1)
+        return share, dist + noise.abs()
+
+
+def test_points_along_a_line_leave_the_turn_about_it_undetermined():
+    """Three or four points on a line pin every turn but the one about that line, however many there are: the
+    test turns about the line that best fits the points seen, not only about the line through two. Points off
+    the line pin it (every frame determined), and so do the same points when the hull sees the turn."""
+    d = torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64) / math.sqrt(2)  # not a principal axis of the box
+    F = 6
+    still = RigidMotion(torch.eye(3, dtype=torch.float64).expand(1, F, 3, 3), torch.zeros(1, F, 3, dtype=torch.float64))
+    for n in (3, 4):
+        on_line = torch.linspace(-0.05, 0.05, n, dtype=torch.float64)[:, None] * d
+        undetermined, about_line = motion_check._undetermined(_PointContext(on_line, F), still, math.radians(5))
+        assert bool(undetermined[0, 1:].all()) and torch.equal(about_line, undetermined), n
+        off_line = on_line.clone()
+        off_line[0, 2] += 0.03  # 3 cm off the line: a 5 degree turn about it moves that point 2.6 mm
+        undetermined, about_line = motion_check._undetermined(_PointContext(off_line, F), still, math.radians(5))
+        assert not bool(undetermined.any()) and not bool(about_line.any()), n
+        undetermined, _ = motion_check._undetermined(_PointContext(on_line, F, hull_sees=True), still, math.radians(5))
+        assert not bool(undetermined.any()), n
 
 
 class _FlatContext:

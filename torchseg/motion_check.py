@@ -32,12 +32,13 @@ flagged. Every flagged frame is said in a ``TorchsegWarning``, one per segment.
 neighbours and still not pinned down, when the evidence does not change if it turns: a
 near-cylinder turned about its own axis, a small plate held by one point. Every kept motion is
 turned by ``undetermined_deg`` about the segment's principal axes through its points seen in that
-frame (and about the line through them where two are seen), both ways; where the best of these
+frame (and about the line that best fits them where two or more are seen: points along a line, a finger's
+clicks, do not see a turn about it), both ways; where the best of these
 turns is worse by less than one robust standard deviation of the segment's own evidence (its
 spread over the frames, without the floors above), the motion is marked ``undetermined``: its
 rotation is known no better than that. Nothing is replaced (there is nothing better supported),
 and one warning per segment lists those frames. Measured at 1 cm: every frame of ``arm_hand``'s
-hand (a 3 cm plate with one point, 6.4° off at worst), 25 of the humanoid's 110 motions (the
+hand (a 3 cm plate with one point, 6.4° off at worst), 31 of the humanoid's 110 motions (the
 forearms about their axes, the one 5.8° off among them), none on ``arm`` and ``chain``.
 
 **Spins completed** (``complete_spin``): where an undetermined segment sees no point in that frame,
@@ -198,10 +199,12 @@ def check_motions(seg: Segmentation, hulls, grid: VoxelGrid, tracks: Tracks, ref
     _warn(seg, flagged, replaced, original)
     undetermined = torch.zeros_like(flagged)
     if config.undetermined_deg > 0:
-        undetermined = _undetermined(ctx, final, math.radians(config.undetermined_deg)) & not_ref
+        undetermined, about_line = _undetermined(ctx, final, math.radians(config.undetermined_deg))
+        undetermined, about_line = undetermined & not_ref, about_line & not_ref
         _warn_undetermined(seg, undetermined, config.undetermined_deg)
         if config.complete_spin:
-            final, completed, partner = _complete_spins(ctx, final, undetermined, _contact(seg, grid))
+            final, completed, partner = _complete_spins(ctx, final, undetermined, _contact(seg, grid),
+                                                        leaning=about_line)
             _warn_completed(seg, completed, partner)
     out = dataclasses.replace(seg, motions=final.to(seg.motions.device, seg.motions.dtype), scores=scores,
                               motion_confidence=conf.gather(-1, chosen[..., None])[..., 0].clamp(0, 1).float(),
@@ -344,19 +347,20 @@ def _steps(motions: RigidMotion, centre: torch.Tensor) -> tuple[torch.Tensor, to
 
 # determinacy ----------------------------------------------------------------------------
 
-def _undetermined(ctx: _Context, motions: RigidMotion, angle: float) -> torch.Tensor:
-    """(S, F) bool: motions the evidence does not tell from the same motion turned by ``angle`` (rad).
+def _undetermined(ctx: _Context, motions: RigidMotion, angle: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(S, F) bool: motions the evidence does not tell from the same motion turned by ``angle`` (rad); and
+    (S, F) bool: those of them where only the turn about the line of three or more points seen is not told.
 
     Each motion is turned about the segment's pivot in that frame (the mean of the reference positions of
     its points seen there; its voxels' centroid without any), about each principal axis of its own voxels,
-    both ways, and, where two of its points are seen, about the line through them (a turn the two points
-    cannot see): (S, F, 8) perturbations, evaluated in one batch as the check's own candidates. Each piece
-    of evidence is scaled by the segment's own spread over its frames (1.4826 MAD of the motions' share of
-    voxels out of the hull, and of the points' median distance), without the check's floors of one voxel:
-    those say what a voxel of error costs, this asks whether the data, at its own noise, sees the turn.
-    Floors, against a spread of zero only: one voxel of the segment (of the share) and ``POINT_FLOOR_M`` (of
-    the distance; noise-free clicks). A motion is undetermined when its best perturbation is worse by less
-    than one of those standard deviations in both (their hypot)."""
+    both ways, and, where two or more of its points are seen, about the line that best fits them (a turn that
+    points along a line cannot see): (S, F, 8) perturbations, evaluated in one batch as the check's own
+    candidates. Each piece of evidence is scaled by the segment's own spread over its frames (1.4826 MAD of
+    the motions' share of voxels out of the hull, and of the points' median distance), without the check's
+    floors of one voxel: those say what a voxel of error costs, this asks whether the data, at its own
+    noise, sees the turn. Floors, against a spread of zero only: one voxel of the segment (of the share)
+    and ``POINT_FLOOR_M`` (of the distance; noise-free clicks). A motion is undetermined when its best
+    perturbation is worse by less than one of those standard deviations in both (their hypot)."""
     S, F = motions.batch_shape
     ref = ctx.reference_frame
     seen = ctx.pts_mask  # (S, F, P): seen in the frame and at the reference
@@ -374,8 +378,12 @@ def _undetermined(ctx: _Context, motions: RigidMotion, angle: float) -> torch.Te
     _, pts_scale = _robust(dist[..., 0], not_ref, torch.full_like(voxel, POINT_FLOOR_M))
     dv = ((share[..., 1:] - share[..., :1]) / vol_scale[:, None, None]).nan_to_num(0.0)
     dp = ((dist[..., 1:] - dist[..., :1]) / pts_scale[:, None, None]).nan_to_num(0.0)
-    gap = torch.hypot(dv.clamp_min(0), dp.clamp_min(0)).amin(-1)  # (S, F) the least telling turn
-    return gap < 1
+    gap = torch.hypot(dv.clamp_min(0), dp.clamp_min(0))  # (S, F, 8): turns about the 4 axes, then back
+    axis_gap = gap.view(S, F, 2, 4).amin(2)  # (S, F, 4) the least telling way about each axis
+    undetermined = axis_gap.amin(-1) < 1
+    # the 4th axis is the points' line; from 3 points on it is not one the principal turns (and 2 points) cover
+    principal = torch.where(count >= 3, axis_gap[..., :3].amin(-1), axis_gap.amin(-1)) < 1
+    return undetermined, undetermined & ~principal
 
 
 def _contact(seg: Segmentation, grid: VoxelGrid) -> torch.Tensor:
@@ -385,8 +393,8 @@ def _contact(seg: Segmentation, grid: VoxelGrid) -> torch.Tensor:
     return segment_adjacency(seg.resolved, grid, seg.segment_ids).contact.to(seg.resolved.device)
 
 
-def _complete_spins(ctx: _Context, motions: RigidMotion, undetermined: torch.Tensor,
-                    contact: torch.Tensor) -> tuple[RigidMotion, torch.Tensor, torch.Tensor]:
+def _complete_spins(ctx: _Context, motions: RigidMotion, undetermined: torch.Tensor, contact: torch.Tensor,
+                    leaning: torch.Tensor | None = None) -> tuple[RigidMotion, torch.Tensor, torch.Tensor]:
     """Undetermined motions of segments that see no point, completed about their long axis from a neighbour.
 
     A limb-like segment without a point in a frame is placed by its volume alone, and a near-cylinder's volume does
@@ -397,6 +405,10 @@ def _complete_spins(ctx: _Context, motions: RigidMotion, undetermined: torch.Ten
     n), n the determined neighbour it touches most (``contact`` (S, S)); a segment completed in one round is a
     neighbour in the next. The turned motion is kept only where its share of voxels out of the hull stays within
     one robust standard deviation of the original's (the determinacy test's scale): the volume did not see the turn.
+    ``leaning`` (S, F) bool, optional: undetermined motions that are neighbours all the same, those whose one unseen
+    turn is about the line of their three or more points (``_undetermined``); every turn about their principal axes
+    is seen, so they pin the hinge as a determined neighbour does (measured: leaving them out turned three frames
+    of a pointless leg of a held-out quadruped 10-46 degrees off, from under 3).
 
     Returns the motions, (S, F) bool completed, and (S, F) long the neighbour each completed motion followed (-1)."""
     S, F = motions.batch_shape
@@ -414,7 +426,7 @@ def _complete_spins(ctx: _Context, motions: RigidMotion, undetermined: torch.Ten
     _, vol_scale = _robust(share0[..., 0], not_ref, voxel)
     touching = (contact > 0) & ~torch.eye(S, dtype=torch.bool, device=dev)
     for _ in range(S):  # rounds: a completed segment becomes a neighbour; S ~ 10, one or two rounds in practice
-        known = ~undetermined | completed  # (S, F)
+        known = ~undetermined | completed if leaning is None else ~undetermined | completed | leaning  # (S, F)
         weight = torch.where(touching[:, None, :] & known.T[None], contact[:, None, :].to(share0.dtype), -1.0)
         best, n = weight.max(-1)  # (S, F) the most touching determined neighbour
         todo = open_ & ~completed & (best > 0)
@@ -467,16 +479,16 @@ def _principal_axes(ctx: _Context) -> torch.Tensor:
 
 def _turn_axes(ctx: _Context, ref_pts: torch.Tensor, seen: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
     """(S, F, 4, 3) unit axes to turn each segment about in each frame: the principal axes of its own voxels,
-    and the line through its points where two are seen (else the first principal axis again)."""
+    and the line that best fits its points seen there, where two or more are (else the first principal axis
+    again): points along a line, however many, do not see a turn about it."""
     axes = _principal_axes(ctx)  # (S, 3, 3) rows
     axes = axes[:, None].expand(-1, count.shape[1], -1, -1)  # (S, F, 3, 3)
-    order = torch.argsort((~seen).to(torch.int8), dim=-1, stable=True)  # (S, F, P) seen points first
-    first = ref_pts.gather(2, order[..., :1, None].expand(-1, -1, 1, 3))[:, :, 0]
-    second = ref_pts.gather(2, order[..., 1:2, None].expand(-1, -1, 1, 3))[:, :, 0] if ref_pts.shape[2] > 1 else first
-    line = second - first
-    norm = line.norm(dim=-1, keepdim=True)
-    two = (count == 2)[..., None] & (norm > 0)
-    extra = torch.where(two, line / norm.clamp_min(1e-12), axes[:, :, 0])
+    pts = torch.where(seen[..., None], ref_pts, 0.0)  # (S, F, P, 3); unseen rows out (they may be NaN)
+    mean = pts.sum(2, keepdim=True) / count.clamp_min(1)[..., None, None]
+    X = torch.where(seen[..., None], pts - mean, 0.0)
+    line = torch.linalg.eigh(X.transpose(-1, -2) @ X).eigenvectors[..., -1]  # (S, F, 3) the points' longest axis
+    spread = X.square().sum((-1, -2))
+    extra = torch.where(((count >= 2) & (spread > 0))[..., None], line, axes[:, :, 0])
     return torch.cat([axes, extra[:, :, None]], 2)
 
 

@@ -425,8 +425,9 @@ def _complete_spins(ctx: _Context, motions: RigidMotion, undetermined: torch.Ten
     voxel = 1 / ctx.own_mask.sum(-1).clamp_min(1).to(share0.dtype)
     _, vol_scale = _robust(share0[..., 0], not_ref, voxel)
     touching = (contact > 0) & ~torch.eye(S, dtype=torch.bool, device=dev)
+    leaning = torch.zeros_like(undetermined) if leaning is None else leaning
     for _ in range(S):  # rounds: a completed segment becomes a neighbour; S ~ 10, one or two rounds in practice
-        known = ~undetermined | completed if leaning is None else ~undetermined | completed | leaning  # (S, F)
+        known = ~undetermined | completed | leaning  # (S, F)
         weight = torch.where(touching[:, None, :] & known.T[None], contact[:, None, :].to(share0.dtype), -1.0)
         best, n = weight.max(-1)  # (S, F) the most touching determined neighbour
         todo = open_ & ~completed & (best > 0)

@@ -368,7 +368,7 @@ def _undetermined(ctx: _Context, motions: RigidMotion, angle: float) -> tuple[to
     ref_pts = ctx.ref_pts[:, None].expand(-1, F, -1, -1)  # (S, F, P, 3)
     mean = (ref_pts * seen[..., None]).sum(2) / count.clamp_min(1)[..., None]
     pivot = torch.where((count > 0)[..., None], mean, ctx.centre[:, None])  # (S, F, 3)
-    turned = _turned(motions, pivot, _turn_axes(ctx, ref_pts, seen, count), angle)  # (S, F, K)
+    turned = _turned(motions, pivot, _turn_axes(ctx, ref_pts - mean[:, :, None], seen, count), angle)  # (S, F, K)
     cand = RigidMotion(torch.cat([motions.R[:, :, None], turned.R], 2), torch.cat([motions.t[:, :, None], turned.t], 2))
     share, dist = ctx.evaluate(cand)  # (S, F, 1 + K)
     not_ref = torch.ones(F, dtype=torch.bool, device=share.device)
@@ -478,15 +478,14 @@ def _principal_axes(ctx: _Context) -> torch.Tensor:
     return torch.linalg.eigh(X.transpose(1, 2) @ X).eigenvectors.transpose(1, 2)
 
 
-def _turn_axes(ctx: _Context, ref_pts: torch.Tensor, seen: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+def _turn_axes(ctx: _Context, offsets: torch.Tensor, seen: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
     """(S, F, 4, 3) unit axes to turn each segment about in each frame: the principal axes of its own voxels,
     and the line that best fits its points seen there, where two or more are (else the first principal axis
-    again): points along a line, however many, do not see a turn about it."""
+    again): points along a line, however many, do not see a turn about it. offsets (S, F, P, 3): the points'
+    reference positions less the mean of those seen (``seen`` (S, F, P), ``count`` (S, F) of them)."""
     axes = _principal_axes(ctx)  # (S, 3, 3) rows
     axes = axes[:, None].expand(-1, count.shape[1], -1, -1)  # (S, F, 3, 3)
-    pts = torch.where(seen[..., None], ref_pts, 0.0)  # (S, F, P, 3); unseen rows out (they may be NaN)
-    mean = pts.sum(2, keepdim=True) / count.clamp_min(1)[..., None, None]
-    X = torch.where(seen[..., None], pts - mean, 0.0)
+    X = offsets * seen[..., None]  # (S, F, P, 3), the unseen rows 0
     line = torch.linalg.eigh(X.transpose(-1, -2) @ X).eigenvectors[..., -1]  # (S, F, 3) the points' longest axis
     spread = X.square().sum((-1, -2))
     extra = torch.where(((count >= 2) & (spread > 0))[..., None], line, axes[:, :, 0])

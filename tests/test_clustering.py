@@ -609,3 +609,40 @@ def test_after_the_last_frame_an_open_point_joins_the_cluster_it_clearly_fits():
         folded = update_clusters(cluster_points(tracks, frames=range(1, 11), last=False), tracks, 11, last=True)
         assert torch.equal(folded.labels, closed.labels)
     assert joined >= 3
+
+
+def test_after_the_last_frame_clusters_kept_apart_only_by_their_history_merge():
+    """Procedural chain seed 35 with every camera turned 0.1 degrees (bench_faults' rotation_0.1deg): a pair ratio of
+    the link next to the base's points crosses 1 a frame earlier than clean, and the two points of that link spend
+    the early folds in different clusters; clusters never merge while frames follow, so they stayed two one-point
+    clusters to the end (the link then grew two segments). After the last frame clusters whose union is mutually
+    rigid and that the best partition puts together merge: the link's two points are one cluster, every cluster is
+    mutually rigid and holds one segment's points, and the clean capture's clusters are unchanged."""
+    from torchseg import triangulation
+    from torchseg.config import load
+
+    syn = make_scene("random", "full", seed=35)
+    cams = syn.scene.cameras
+    g = torch.Generator().manual_seed(35)
+    axes = torch.randn(len(cams), 3, generator=g, dtype=torch.float64)
+    turn = axis_angle_to_matrix(axes / axes.norm(dim=-1, keepdim=True) * math.radians(0.1)).to(cams.R.dtype)
+    turned = dataclasses.replace(syn.scene, cameras=type(cams)(cams.names, cams.K, turn @ cams.R, cams.t, cams.dist,
+                                                               cams.resolution))
+    config = load(None, [f"hull.voxel_size={syn.voxel_size}"])
+    truth = syn.truth.point_segment
+    link = [int(i) for i in (truth == 1).nonzero()[:, 0]]
+    assert len(link) == 2
+    for scene in (syn.scene, turned):
+        tracks = triangulation.scene_tracks(scene, config.triangulation)
+        open_ = cluster_points(tracks, last=False)
+        closed = cluster_points(tracks)
+        if scene is turned:  # apart while frames may follow, one cluster after the last
+            assert open_.labels[link[0]] != open_.labels[link[1]]
+        assert int(closed.labels[link[0]]) >= 0 and closed.labels[link[0]] == closed.labels[link[1]]
+        for members in closed.clusters:
+            m = list(members)
+            assert torch.nan_to_num(closed.ratio[m][:, m], nan=0.0).max() <= 1
+            assert truth[m].unique().numel() == 1, members
+        d = open_.labels >= 0  # the decided points are grouped as they were, or merged
+        assert bool(((open_.labels[d][:, None] == open_.labels[d][None]) <=
+                     (closed.labels[d][:, None] == closed.labels[d][None])).all())

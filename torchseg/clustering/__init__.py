@@ -58,17 +58,21 @@ After each folded frame:
 
 A point *may join* a cluster only if none of its members was in a different cluster
 than the point at the previous frame, so each partition of the decided points refines
-the previous one: clusters never merge. A point rejected by every cluster only because
-of that waits in the pool for a frame instead of founding a cluster. A point rigid
-with several clusters stays undecided, label -1 and ``ambiguous``, until the evidence
-rejects all but one; one seen only while the segments were in one relative pose stays
-so for good. After the last frame (``last``) no evidence is left to wait for: a point open
+the previous one: clusters never merge while frames follow. A point rejected by every
+cluster only because of that waits in the pool for a frame instead of founding a cluster.
+A point rigid with several clusters stays undecided, label -1 and ``ambiguous``, until the
+evidence rejects all but one; one seen only while the segments were in one relative pose
+stays so for good. After the last frame (``last``) no evidence is left to wait for: a point open
 for several clusters joins the one the best partition puts it with, where its joint-test
 score ``(chi2 - dof) / sqrt(2 dof)`` is better than with every other open cluster it was
 seen with by k (= ``threshold_sigmas``) standard deviations; a point near a joint, which
 fits both about as well, stays undecided. (A thigh that moves a few degrees against its
 shin keeps most of its points rigid with both, and without this they were left out of
-its segment for good: procedural quadruped seed 32 kept 1 of its 4 points.) The
+its segment for good: procedural quadruped seed 32 kept 1 of its 4 points.) And clusters
+that the history alone kept apart merge: those whose union is mutually rigid and that the
+best partition puts together. (A pair ratio near 1 that crosses it a frame early can send
+two points of one segment through different clusters in the early folds; procedural chain
+seed 35 with its cameras turned 0.1 degrees grew two one-point segments out of one link.) The
 reference frame alone gives one cluster of all points present in it; points never
 present with another have label -1 and are not ambiguous. The result depends only on
 the folded frames and their order: ``cluster_points`` folds them one by one exactly as

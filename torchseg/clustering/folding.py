@@ -66,7 +66,8 @@ def update_clusters(
     and ``config`` the same. The clusters of the result refine those of ``clusters`` (see
     the module docstring); undecided points may join them. ``last``: the last of these frames
     is the last there will be, so a point still open for several clusters after it joins the one
-    the best partition puts it with, rather than wait for evidence that will not come.
+    the best partition puts it with, rather than wait for evidence that will not come, and
+    clusters whose union is mutually rigid and that the best partition puts together merge.
     """
     config = config or ClusteringConfig()
     if not isinstance(clusters, PointClusters):

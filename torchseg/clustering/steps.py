@@ -8,7 +8,7 @@ import torch
 from .config import ClusteringConfig
 from .evidence import _Series
 from .joint_test import _fit, _fit_scores
-from .partition import _compact, _linkage, _partition
+from .partition import _compact, _linkage, _merge_rigid, _partition
 
 
 def _step(labels: torch.Tensor, link: torch.Tensor, series: _Series, k: int, quantiles, config: ClusteringConfig,
@@ -17,7 +17,9 @@ def _step(labels: torch.Tensor, link: torch.Tensor, series: _Series, k: int, qua
     until nothing moves (see the module docstring). ``link`` (N, N) the pair ratios, NaN: no
     evidence. ``last``: no frame follows, so a point open for several clusters no longer waits for
     the evidence to reject all but one: it joins the one of them that the best partition puts it with,
-    where it fits that one by ``threshold_sigmas`` better than the others (``_clearly_best``)."""
+    where it fits that one by ``threshold_sigmas`` better than the others (``_clearly_best``); and clusters
+    whose union is mutually rigid and that the best partition puts together merge (their history alone kept
+    them apart)."""
     N = labels.shape[0]
     rows = torch.arange(N, device=labels.device)
     decided = labels >= 0
@@ -69,6 +71,9 @@ def _step(labels: torch.Tensor, link: torch.Tensor, series: _Series, k: int, qua
         if formed is None:
             break
         labels = formed
+    if last:  # clusters apart only because clusters never merge while frames follow
+        together_best = (best[:, None] == best[None, :]) & (best >= 0)[:, None]
+        labels = _merge_rigid(torch.where(together_best, link, float("inf")), labels)
     return labels
 
 

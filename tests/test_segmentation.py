@@ -155,6 +155,33 @@ def test_resolution_rebuilds_the_hull_where_every_voxel_is_claimed_twice():
     assert torch.equal(seg.resolved == -1, ~ref_hull)
 
 
+def test_finish_drops_a_segment_without_points_whose_volume_went_back():
+    """A segment without points grown from a bar's volume before the bar's points formed their cluster (it moves as
+    the bar does) keeps none of that volume once the bar claims it too: ``finish`` drops it, as every fold does,
+    rather than leave it to split the bar with the resolution (procedural chain seed 35 with 30 % of its observations
+    dropped kept such a segment, 1191 of its first link's voxels: the refinement after the last fold had given
+    them back). One that holds a region of its own (where the bar's own segment has a wrong motion) is kept."""
+    from torchseg.segmentation.growth import _add_segment
+    from torchseg.segmentation.masks import _update_masks
+
+    config = SegmentationConfig()
+    for wrong_bar in (False, True):
+        state, ref_hull, hulls, truth = _bars_state()
+        bar = state.segments[1]
+        idx = state.hull_index
+        ghost = _add_segment(state, (), origin=truth[idx[:, 0], idx[:, 1], idx[:, 2]] == 2)  # bar B's voxels
+        for f in state.folded[1:]:
+            state.targets[f] = segmentation.tolerance_table(hulls[f], 1)
+            ghost.motions[f], ghost.scores[f] = bar.motions[f], 1.0
+            if wrong_bar:
+                bar.motions[f] = RigidMotion(torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
+        _update_masks(state, config)
+        seg = segmentation.finish(state, hulls.shape[0], config)
+        assert (ghost.id in seg.segment_ids) == wrong_bar
+        if not wrong_bar:
+            assert seg.segment_ids == (1, 2) and torch.equal(seg.resolved[ref_hull].long(), truth[ref_hull])
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_resolution_under_noisy_hulls_leaves_their_surface_out(seed):
     """Masks a voxel off: half of every frame's surface voxels carved at random. Fitted there, the coverage

@@ -51,9 +51,12 @@ def finish(state: SegmentationState, frames: int, config: SegmentationConfig) ->
     """Final labels, resolution, and motions for all ``frames`` of the scene.
 
     A frame not folded (none, unless the caller folded a subset) gets the motion of the
-    nearest folded frame.
+    nearest folded frame. A segment without points whose own voxels fell below the size that
+    created it is dropped first, as after every fold (``_prune_pointless``): the refinement after
+    the last fold (``refine_history``) can hand its volume back to a segment with points.
     """
     warn_if_raised(state, config)
+    _prune_pointless(state, config)
     S, F = len(state.segments), frames
     grid, dev = state.grid, state.ref_hull.device
     X, Y, Z = grid.shape

@@ -680,9 +680,10 @@ def test_empty_hull_and_over_budget_grid_are_refused(arm_small):
 
 
 def test_screen_views_leaves_out_a_view_alone_in_rejecting_and_keeps_noisy_masks(arm_small):
-    """A mask cut near its edge rejects less than ``disagreement`` of the hull, but many times what any other
-    view rejects: left out by ``disagreement_ratio`` (and kept with the ratio test off). Every mask's
-    boundary 1 px off moves every view alike: nothing is left out."""
+    """A mask with its last two fifths cut off rejects less than ``disagreement`` of the hull, but misses much of
+    it by more than ``disagreement_margin_px``, which no other view does: left out by ``disagreement_ratio`` (and
+    kept with the ratio test off). Every mask's boundary 1 or 2 px off misses the hull by less: nothing is left
+    out."""
     import dataclasses
 
     import torch.nn.functional as F
@@ -693,13 +694,15 @@ def test_screen_views_leaves_out_a_view_alone_in_rejecting_and_keeps_noisy_masks
     scene, grid, config = arm_small
     sil = scene.silhouettes.clone()
     cols = sil[4, 1].any(0).nonzero()[:, 0]
-    sil[4, 1, :, int(torch.quantile(cols.float(), 0.8)):] = False  # the last fifth of the object's columns
+    sil[4, 1, :, int(torch.quantile(cols.float(), 0.6)):] = False  # the last two fifths of the object's columns
     cut = dataclasses.replace(scene, silhouettes=sil)
     loose = dataclasses.replace(config, max_disagreeing_views=config.max_disagreeing_views + 1)
     absent = torch.zeros(1, len(scene.cameras), dtype=torch.bool)
-    share = _rejected_share(cut, grid, carve(scene.cameras, sil[4:5], grid, loose, absent), absent, loose, 4)[0]
+    share, deep = (s[0] for s in _rejected_share(cut, grid, carve(scene.cameras, sil[4:5], grid, loose, absent),
+                                                  absent, loose, 4))
     assert config.disagreement_floor <= float(share[1]) < config.disagreement  # the absolute test keeps it
-    assert float(share[1]) >= config.disagreement_ratio * float(share[torch.arange(len(share)) != 1].max())
+    assert float(deep[1]) >= config.disagreement_floor  # but it misses the cut part by more than the margin
+    assert bool((deep <= share).all()) and float(deep[torch.arange(len(deep)) != 1].max()) < 0.01
     with pytest.warns(TorchsegWarning, match=r"'cam01' left out of frame 4"):
         assert screen_views(cut, grid, config).absent.nonzero().tolist() == [[4, 1]]
     with warnings.catch_warnings():
@@ -707,10 +710,40 @@ def test_screen_views_leaves_out_a_view_alone_in_rejecting_and_keeps_noisy_masks
         assert screen_views(cut, grid, dataclasses.replace(config, disagreement_ratio=0)).absent is None
         x = scene.silhouettes.float().flatten(0, 1)[:, None]
         g = torch.Generator().manual_seed(0)
-        grown, shrunk = F.max_pool2d(x, 3, 1, 1), -F.max_pool2d(-x, 3, 1, 1)
-        noisy = torch.where(torch.rand(x.shape[0], 1, 1, 1, generator=g) < 0.5, grown, shrunk)
-        noisy = dataclasses.replace(scene, silhouettes=(noisy[:, 0] > 0.5).view_as(scene.silhouettes))
-        assert screen_views(noisy, grid, config).absent is None
+        for px in (1, 2):
+            grown, shrunk = F.max_pool2d(x, 2 * px + 1, 1, px), -F.max_pool2d(-x, 2 * px + 1, 1, px)
+            noisy = torch.where(torch.rand(x.shape[0], 1, 1, 1, generator=g) < 0.5, grown, shrunk)
+            noisy = dataclasses.replace(scene, silhouettes=(noisy[:, 0] > 0.5).view_as(scene.silhouettes))
+            assert screen_views(noisy, grid, config).absent is None
+
+
+def test_screen_views_leaves_out_a_cut_mask_beside_a_view_that_alone_carves_in_every_frame(arm_small):
+    """Every view's masks but camera 0's grown by 3 px: camera 0 alone carves a shell, a quarter of the hull the
+    others agree on, in every frame. A mask of camera 1 cut in half in frame 4 rejects about twice that, not many
+    times the frame's next view, but it misses much of the hull by more than ``disagreement_margin_px``, which
+    camera 1 never does otherwise: that view alone is left out (procedural seed 36, whose camera 0 alone carves
+    20-29 % of every frame, kept such a cut)."""
+    import dataclasses
+
+    import torch.nn.functional as F
+
+    from torchseg.errors import TorchsegWarning
+    from torchseg.hull import _rejected_share, carve, screen_views
+
+    scene, grid, config = arm_small
+    x = scene.silhouettes.float().flatten(0, 1)[:, None]
+    sil = (F.max_pool2d(x, 7, 1, 3)[:, 0] > 0).view_as(scene.silhouettes)
+    sil[:, 0] = scene.silhouettes[:, 0]
+    cols = sil[4, 1].any(0).nonzero()[:, 0]
+    sil[4, 1, :, int(torch.quantile(cols.float(), 0.5)):] = False
+    cut = dataclasses.replace(scene, silhouettes=sil)
+    loose = dataclasses.replace(config, max_disagreeing_views=config.max_disagreeing_views + 1)
+    absent = torch.zeros(scene.frames, len(scene.cameras), dtype=torch.bool)
+    share, deep = _rejected_share(cut, grid, carve(scene.cameras, sil, grid, loose, absent), absent, loose)
+    assert float(share[:, 0].min()) > 0.1 and float(share[4, 1]) < config.disagreement_ratio * float(share[4, 0])
+    assert float(deep[4, 1]) > config.disagreement_floor and float(deep[:, 0].max()) < 0.05
+    with pytest.warns(TorchsegWarning, match=r"'cam01' left out of frame 4"):
+        assert screen_views(cut, grid, config).absent.nonzero().tolist() == [[4, 1]]
 
 
 def test_dilate_is_the_cube_or_the_ball_around_each_voxel():

@@ -98,10 +98,13 @@ class HullConfig:
     """A view whose mask rejects this share of the hull the other views agree on is left out of that frame, with a
     warning (a mask the segmenter lost the object in); 1 turns the check off."""
     disagreement_ratio: float = 8.0
-    """... and so is one that rejects at least this many times the share of the frame's next most rejecting view and
+    """... and so is one whose mask misses by more than ``disagreement_margin_px`` at least this many times the share
     of its own median frame, and at least ``disagreement_floor`` (a cut mask that misses part of the object); 0: off"""
     disagreement_floor: float = 0.1
     """the least share a view must reject to be left out by ``disagreement_ratio``"""
+    disagreement_margin_px: int = 6
+    """``disagreement_ratio`` counts the hull voxels a view's mask misses by more than this many pixels: a boundary
+    a few pixels off misses none of them"""
     max_absent_views: int = 1
     """Most views a frame may carve without (missing or left out); more raise an error naming cameras and frames."""
 
@@ -117,6 +120,7 @@ class HullConfig:
         check_number("hull.disagreement", self.disagreement, above=0, maximum=1)
         check_number("hull.disagreement_ratio", self.disagreement_ratio, minimum=0)
         check_number("hull.disagreement_floor", self.disagreement_floor, minimum=0, maximum=1)
+        check_number("hull.disagreement_margin_px", self.disagreement_margin_px, integer=True, minimum=0)
         check_number("hull.max_absent_views", self.max_absent_views, integer=True, minimum=0)
 
 
@@ -338,11 +342,12 @@ def screen_views(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(
 
     A view disagrees when its mask rejects at least ``config.disagreement`` of the voxels the other
     views agree on (the hull carved with one more disagreeing view allowed, ``k + 1`` of C) that it
-    sees, or ``config.disagreement_ratio`` times the share of the frame's next most rejecting view
-    and of the view's own median frame (and at least ``config.disagreement_floor``): a mask the
-    segmenter lost the object in, or cut, while the other views see the whole object. A boundary a
-    pixel or two off rejects only a thin shell, and every view's alike; a view that alone carves
-    much of the object rejects much of that hull, but in every frame. At most ``config.max_absent_views``
+    sees, or when the share of them its mask misses by more than ``config.disagreement_margin_px``
+    pixels is at least ``config.disagreement_floor`` and ``config.disagreement_ratio`` times that
+    share in the view's own median frame: a mask the segmenter lost the object in, or cut, while
+    the other views see the whole object. A boundary a few pixels off misses the hull by less
+    than the margin, in every view; a view that alone carves much of the object misses it by more,
+    but in every frame. At most ``config.max_absent_views``
     views are left out of a frame, counting those absent already (missing silhouette files),
     the worst first; more missing files than that in one frame raise ``SceneError`` naming
     the cameras and frames, and so does any missing file under ``missing_silhouettes =
@@ -372,40 +377,44 @@ def screen_views(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(
     if config.disagreement < 1 and C > 2 and bool((room > 0).any()):
         loose = replace(config, max_disagreeing_views=config.max_disagreeing_views + 1)
         step = max(1, config.chunk_bytes // grid.numel)  # frames whose hulls are held at once
-        share = torch.cat([_rejected_share(scene, grid, carve(scene.cameras, scene.silhouettes[s:s + step], grid,
-                                                              loose, absent[s:s + step]), absent[s:s + step], loose, s)
-                           for s in range(0, F, step)])  # (F, C), 0 where absent
-        rank = share.argsort(1, descending=True).argsort(1)  # (F, C) 0 for the worst view
-        second = share.topk(2, dim=1).values[:, 1:]  # (F, 1) the next most rejecting view's share
-        usual = torch.where(absent, torch.nan, share).nanmedian(0).values.nan_to_num(0)  # (C,) each view's
-        # noise moves every view's boundary, so that the worst view rejects a few times the next one at most
-        # (masks 2 px off: up to 4.4x); a view that alone carves much of the object (a camera above it) rejects
-        # many times the others' share but does so in every frame; a lost or cut mask is alone in rejecting,
-        # in its frame (15-34x the next view, 20x its own other frames)
+        share, deep = (torch.cat(t) for t in zip(*(
+            _rejected_share(scene, grid, carve(scene.cameras, scene.silhouettes[s:s + step], grid, loose,
+                                               absent[s:s + step]), absent[s:s + step], loose, s)
+            for s in range(0, F, step))))  # (F, C) each, 0 where absent
+        usual = torch.where(absent, torch.nan, deep).nanmedian(0).values.nan_to_num(0)  # (C,) each view's
+        # masks 2 px off reject up to a third of the hull (a thin part eroded), but where a view misses 8x its
+        # median frame's share by more than 6 px, that share is at most 6.6 % (40 procedural seeds at 1 cm); a
+        # camera that alone carves much of the object (seed 36: 14-20 % by more than 6 px) does so in every frame;
+        # one alone carving a region in a few frames misses up to 5.3 %; a lost or cut mask 15-100 %
         ratio = config.disagreement_ratio
-        outlier = ((ratio > 0) & (share >= config.disagreement_floor) & (share >= ratio * second)
-                   & (share >= ratio * usual))
-        dropped = ((share >= config.disagreement) | outlier) & (rank < room[:, None])
+        outlier = (ratio > 0) & (deep >= config.disagreement_floor) & (deep >= ratio * usual)
+        candidate = (share >= config.disagreement) | outlier
+        rank = deep.masked_fill(~candidate, -1.0).argsort(1, descending=True).argsort(1)  # (F, C) 0: the worst
+        dropped = candidate & (rank < room[:, None])
         for f, c in dropped.nonzero().tolist():
             warnings.warn(f"hull: camera {scene.cameras.names[c]!r} left out of frame {f}: its silhouette rejects "
-                          f"{100 * float(share[f, c]):.0f}% of the hull the other views agree on (the next view "
-                          f"{100 * float(second[f, 0]):.0f}%)", TorchsegWarning, stacklevel=2)
+                          f"{100 * float(share[f, c]):.0f}% of the hull the other views agree on, "
+                          f"{100 * float(deep[f, c]):.0f}% by more than {config.disagreement_margin_px} px (in its "
+                          f"median frame {100 * float(usual[c]):.1f}%)", TorchsegWarning, stacklevel=2)
         absent |= dropped
     return replace(scene, absent=absent if bool(absent.any()) else None)
 
 
 def _rejected_share(scene: Scene, grid: VoxelGrid, agreed: torch.Tensor, absent: torch.Tensor,
-                    config: HullConfig, first: int = 0) -> torch.Tensor:
-    """(F', C): per frame and view, the share of the ``agreed`` hull voxels (F', X, Y, Z) of the scene's frames
-    first, first + 1, ... that it sees and its mask rejects; absent (F', C)."""
+                    config: HullConfig, first: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(F', C) twice: per frame and view, the share of the ``agreed`` hull voxels (F', X, Y, Z) of the scene's
+    frames first, first + 1, ... that it sees and its mask rejects, and the share its mask misses by more than
+    ``config.disagreement_margin_px`` pixels (outside the mask dilated by that many, a square); absent (F', C)."""
     rig = _Rig(scene.cameras.to(scene.device), grid, config)
     F, C = absent.shape
-    share = torch.zeros(F, C, dtype=torch.float64, device=scene.device)
-    flat_sil = scene.silhouettes[first:first + F].reshape(F, C, -1)
+    share = torch.zeros(2, F, C, dtype=torch.float64, device=scene.device)
+    m = config.disagreement_margin_px
     step = _voxels_per_chunk(config, C, 1, rig.dtype)
     for f in range(F):
+        flat = scene.silhouettes[first + f].reshape(C, -1)
+        sat = _summed_area(scene.silhouettes[first + f][None])  # (1, ...): object pixels in a box around each
         ijk_all = agreed[f].nonzero()
-        rejected = torch.zeros(C, dtype=torch.long, device=scene.device)
+        rejected = torch.zeros(2, C, dtype=torch.long, device=scene.device)
         seeing = torch.zeros(C, dtype=torch.long, device=scene.device)
         for start in range(0, len(ijk_all), step):
             ijk = ijk_all[start:start + step]
@@ -414,12 +423,15 @@ def _rejected_share(scene: Scene, grid: VoxelGrid, agreed: torch.Tensor, absent:
             u, v = torch.round(u), torch.round(v)
             seen = (z > 0) & (u >= 0) & (u <= rig.last_u) & (v >= 0) & (v <= rig.last_v)  # (C, n)
             zero = torch.zeros_like(u)
-            pixel = torch.where(seen, v, zero).long() * rig.W + torch.where(seen, u, zero).long()
-            inside = torch.gather(flat_sil[f], 1, pixel) & seen
-            rejected += (seen & ~inside).sum(1)
+            uv = torch.stack([torch.where(seen, u, zero), torch.where(seen, v, zero)], 1).long()  # (C, 2, n)
+            inside = torch.gather(flat, 1, uv[:, 1] * rig.W + uv[:, 0]) & seen
+            last = torch.stack([rig.last_u, rig.last_v], 1).long()  # (C, 2, 1)
+            near = _box_counts(sat, rig, (uv - m).clamp_min(0), torch.minimum(uv + m, last))[0][0] > 0
+            rejected += torch.stack([seen & ~inside, seen & ~near]).sum(2)
             seeing += seen.sum(1)
-        share[f] = rejected / seeing.clamp_min(1)
-    return share.masked_fill(absent, 0.0)
+        share[:, f] = rejected / seeing.clamp_min(1)
+    share = share.masked_fill(absent, 0.0)
+    return share[0], share[1]
 
 
 def _folder(scene: Scene, name: str) -> Path:

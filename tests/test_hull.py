@@ -718,8 +718,8 @@ def test_screen_views_leaves_out_a_view_alone_in_rejecting_and_keeps_noisy_masks
 
 
 def test_screen_views_leaves_out_a_cut_mask_beside_a_view_that_alone_carves_in_every_frame(arm_small):
-    """Every view's masks but camera 0's grown by 3 px: camera 0 alone carves a shell, a quarter of the hull the
-    others agree on, in every frame. A mask of camera 1 cut in half in frame 4 rejects about twice that, not many
+    """Every view's masks but camera 0's grown by 3 px: camera 0 alone carves a shell, about a quarter of the hull
+    the others agree on, in every frame. A mask of camera 1 cut in half in frame 4 rejects about twice that, not many
     times the frame's next view, but it misses much of the hull by more than ``disagreement_margin_px``, which
     camera 1 never does otherwise: that view alone is left out (procedural seed 36, whose camera 0 alone carves
     20-29 % of every frame, kept such a cut)."""

@@ -101,7 +101,8 @@ class HullConfig:
     """... and so is one whose mask misses by more than ``disagreement_margin_px`` at least this many times the share
     of its own median frame, and at least ``disagreement_floor`` (a cut mask that misses part of the object); 0: off"""
     disagreement_floor: float = 0.1
-    """the least share a view must reject to be left out by ``disagreement_ratio``"""
+    """the least share of that hull a view's mask must miss by more than ``disagreement_margin_px`` to be left out
+    by ``disagreement_ratio``"""
     disagreement_margin_px: int = 6
     """``disagreement_ratio`` counts the hull voxels a view's mask misses by more than this many pixels: a boundary
     a few pixels off misses none of them"""
@@ -410,6 +411,7 @@ def _rejected_share(scene: Scene, grid: VoxelGrid, agreed: torch.Tensor, absent:
     share = torch.zeros(2, F, C, dtype=torch.float64, device=scene.device)
     m = config.disagreement_margin_px
     step = _voxels_per_chunk(config, C, 1, rig.dtype)
+    last = torch.stack([rig.last_u, rig.last_v], 1).long()  # (C, 2, 1) each camera's last pixel column and row
     for f in range(F):
         flat = scene.silhouettes[first + f].reshape(C, -1)
         sat = _summed_area(scene.silhouettes[first + f][None])  # (1, ...): object pixels in a box around each
@@ -425,7 +427,6 @@ def _rejected_share(scene: Scene, grid: VoxelGrid, agreed: torch.Tensor, absent:
             zero = torch.zeros_like(u)
             uv = torch.stack([torch.where(seen, u, zero), torch.where(seen, v, zero)], 1).long()  # (C, 2, n)
             inside = torch.gather(flat, 1, uv[:, 1] * rig.W + uv[:, 0]) & seen
-            last = torch.stack([rig.last_u, rig.last_v], 1).long()  # (C, 2, 1)
             near = _box_counts(sat, rig, (uv - m).clamp_min(0), torch.minimum(uv + m, last))[0][0] > 0
             rejected += torch.stack([seen & ~inside, seen & ~near]).sum(2)
             seeing += seen.sum(1)

@@ -385,7 +385,7 @@ def screen_views(scene: Scene, grid: VoxelGrid, config: HullConfig = HullConfig(
         usual = torch.where(absent, torch.nan, deep).nanmedian(0).values.nan_to_num(0)  # (C,) each view's
         # masks 2 px off reject up to a third of the hull (a thin part eroded), but where a view misses 8x its
         # median frame's share by more than 6 px, that share is at most 6.6 % (40 procedural seeds at 1 cm); a
-        # camera that alone carves much of the object (seed 36: 14-20 % by more than 6 px) does so in every frame;
+        # camera that alone carves much of the object (seed 36: 7.5-13.9 % by more than 6 px) does so in every frame;
         # one alone carving a region in a few frames misses up to 5.3 %; a lost or cut mask 15-100 %
         ratio = config.disagreement_ratio
         outlier = (ratio > 0) & (deep >= config.disagreement_floor) & (deep >= ratio * usual)

@@ -427,7 +427,8 @@ def _rejected_share(scene: Scene, grid: VoxelGrid, agreed: torch.Tensor, absent:
             zero = torch.zeros_like(u)
             uv = torch.stack([torch.where(seen, u, zero), torch.where(seen, v, zero)], 1).long()  # (C, 2, n)
             inside = torch.gather(flat, 1, uv[:, 1] * rig.W + uv[:, 0]) & seen
-            near = _box_counts(sat, rig, (uv - m).clamp_min(0), torch.minimum(uv + m, last))[0][0] > 0
+            count, _ = _box_counts(sat, rig, (uv - m).clamp_min(0), torch.minimum(uv + m, last))  # (1, C, n)
+            near = count[0] > 0  # an object pixel within m of the voxel's
             rejected += torch.stack([seen & ~inside, seen & ~near]).sum(2)
             seeing += seen.sum(1)
         share[:, f] = rejected / seeing.clamp_min(1)
